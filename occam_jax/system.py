@@ -1,0 +1,237 @@
+"""The System protocol: what every simulated robot or benchmark provides to OCCAM.
+
+Nothing in ``occam_jax`` names a concrete system; everything it needs comes through this
+protocol.  A system is a frozen (hashable) dataclass, so it can be a static argument of
+``jax.jit``; its methods are pure functions over pytrees, so ``jax.vmap`` over robots
+(physical parameters), tasks and keys is free.
+
+One *adaptation interval* (``dT``) is one call of :meth:`System.run_segment`.  It starts
+from the simulator state the previous call ended in (reset-free) and returns the raw
+performance metrics plus the :class:`Context` the controller is in afterwards, which is
+what the model reads when choosing the gains of the next interval.
+
+Shapes (``P`` = params dim, ``G`` = gains, ``M`` = metrics, ``H`` x ``D`` = history window,
+``T`` = task-feature dim; ``H``, ``D`` or ``T`` may be 0):
+
+* params ``(P,)`` physical parameters theta, raw units;
+* gains ``(G,)`` raw controller gains inside ``[gain_low, gain_high]``;
+* metrics ``(M,)`` raw metrics, *before* inversion ``1/(1+m)``;
+* ``Context.history`` ``(H, D)``, ``Context.task`` ``(T,)``, both raw (unscaled).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class Context(NamedTuple):
+    """What the controller knows before choosing gains: the history window and task features.
+
+    history: (H, D) last ``H`` rows of the sensor/control log, raw units, time-major.
+    task:    (T,)   features of the upcoming task segment (e.g. track curvature), raw units.
+    """
+
+    history: jax.Array
+    task: jax.Array
+
+
+class Segment(NamedTuple):
+    """Result of running one adaptation interval.
+
+    metrics: (M,) raw metrics measured over the interval (finite even when crashed).
+    context: Context after the interval (the input for choosing the next gains).
+    state:   simulator state to continue from (system-specific pytree).
+    crashed: () bool; True when the run failed (left the road, fell, diverged...).
+    """
+
+    metrics: jax.Array
+    context: Context
+    state: Any
+    crashed: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Box:
+    """An axis-aligned box ``[low, high]`` (tuples so the dataclass stays hashable)."""
+
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+
+    def __post_init__(self):
+        if len(self.low) != len(self.high):
+            raise ValueError(f"Box low/high lengths differ: {len(self.low)} vs {len(self.high)}")
+        if any(lo > hi for lo, hi in zip(self.low, self.high)):
+            raise ValueError(f"Box has low > high: {self.low} / {self.high}")
+
+    @property
+    def dim(self) -> int:
+        return len(self.low)
+
+    def arrays(self) -> tuple[jax.Array, jax.Array]:
+        return jnp.asarray(self.low, jnp.float32), jnp.asarray(self.high, jnp.float32)
+
+    def contains(self, x, atol: float = 0.0) -> np.ndarray:
+        """Boolean mask over the leading axes: every coordinate of ``x`` (..., dim) inside."""
+        x = np.asarray(x)
+        lo, hi = np.asarray(self.low), np.asarray(self.high)
+        tol = atol * np.maximum(hi - lo, 1e-30)
+        return np.all((x >= lo - tol) & (x <= hi + tol), axis=-1)
+
+    def sample(self, key, shape=()) -> jax.Array:
+        lo, hi = self.arrays()
+        return jax.random.uniform(key, shape + (self.dim,), minval=lo, maxval=hi)
+
+    def normalise(self, x):
+        lo, hi = self.arrays()
+        return (x - lo) / (hi - lo)
+
+    def denormalise(self, u):
+        lo, hi = self.arrays()
+        return lo + u * (hi - lo)
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSpace:
+    """Physical-parameter space: the training box and the full (test) box around it.
+
+    ``sample_ood`` draws every randomised dimension outside the training box but inside the
+    full box.  With ``joint_side=True`` all dimensions take the same side (all in their lower
+    gaps or all in their upper gaps), as the original Branin test set was built; otherwise
+    each dimension picks a non-empty gap independently.
+    """
+
+    names: tuple[str, ...]
+    train: Box
+    full: Box
+
+    def __post_init__(self):
+        if not (len(self.names) == self.train.dim == self.full.dim):
+            raise ValueError("ParamSpace names/train/full dimensions differ")
+        inside = all(
+            f_lo <= t_lo and t_hi <= f_hi
+            for t_lo, t_hi, f_lo, f_hi in zip(self.train.low, self.train.high, self.full.low, self.full.high)
+        )
+        if not inside:
+            raise ValueError("ParamSpace training box must lie inside the full box")
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+    def sample_train(self, key, shape=()) -> jax.Array:
+        return self.train.sample(key, shape)
+
+    def sample_ood(self, key, shape=(), joint_side: bool = False) -> jax.Array:
+        t_lo, t_hi = self.train.arrays()
+        f_lo, f_hi = self.full.arrays()
+        has_lower, has_upper = t_lo > f_lo, f_hi > t_hi
+        if not bool(jnp.all(has_lower | has_upper)):
+            empty = [n for n, lo, up in zip(self.names, has_lower, has_upper) if not (lo or up)]
+            raise ValueError(f"no out-of-distribution gap for parameters {empty}")
+        k_side, k_u = jax.random.split(key)
+        side_shape = shape + ((1,) if joint_side else (self.dim,))
+        upper = jax.random.bernoulli(k_side, 0.5, side_shape)
+        upper = jnp.broadcast_to(upper, shape + (self.dim,))
+        upper = jnp.where(has_upper & ~has_lower, True, jnp.where(has_lower & ~has_upper, False, upper))
+        lo = jnp.where(upper, t_hi, f_lo)
+        hi = jnp.where(upper, f_hi, t_lo)
+        u = jax.random.uniform(k_u, shape + (self.dim,))
+        # keep strictly outside the training box: never return its boundary value
+        u = jnp.clip(u, 1e-3, 1.0 - 1e-3)
+        return lo + u * (hi - lo)
+
+    def check(self, params, where: str = "params", box: str = "full") -> None:
+        """Raise ValueError if concrete ``params`` (..., P) have the wrong size, NaNs or lie outside ``box``."""
+        p = np.asarray(params)
+        if p.shape[-1:] != (self.dim,):
+            raise ValueError(f"{where}: expected last axis {self.dim} ({', '.join(self.names)}), got shape {p.shape}")
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"{where}: contains NaN or inf")
+        b = self.full if box == "full" else self.train
+        bad = ~b.contains(p, atol=1e-6)
+        if np.any(bad):
+            raise ValueError(f"{where}: {int(bad.sum())} parameter vector(s) outside the {box} box {b}")
+
+
+@dataclasses.dataclass(frozen=True)
+class System:
+    """Base class of every system (benchmarks and robots).
+
+    Subclasses set the class-level description fields and implement the four pure methods.
+    ``cost_weights`` r define the reward J = r . y_scaled that OCCAM maximises, where
+    y_scaled is the standard-scaled *inverted* metric vector.
+    """
+
+    name: str = "system"
+    params: ParamSpace = None  # type: ignore[assignment]
+    gain_names: tuple[str, ...] = ()
+    gains: Box = None  # type: ignore[assignment]
+    nominal_gains: tuple[float, ...] = ()
+    metric_names: tuple[str, ...] = ()
+    invert_metrics: tuple[bool, ...] = ()
+    cost_weights: tuple[float, ...] = ()
+    history_length: int = 0
+    history_names: tuple[str, ...] = ()
+    task_dim: int = 0
+    ood_joint_side: bool = False
+
+    # -- sizes ---------------------------------------------------------------------------
+    @property
+    def n_gains(self) -> int:
+        return len(self.gain_names)
+
+    @property
+    def n_metrics(self) -> int:
+        return len(self.metric_names)
+
+    @property
+    def history_dim(self) -> int:
+        return len(self.history_names)
+
+    # -- pure functions every system implements -------------------------------------------
+    def sample_task(self, key) -> Any:
+        """A random training task (pytree of arrays; may be an empty array)."""
+        del key
+        return jnp.zeros((0,), jnp.float32)
+
+    def init_state(self, params, task, key) -> Any:
+        """Simulator state at the start of an episode."""
+        raise NotImplementedError
+
+    def initial_context(self, params, task, state) -> Context:
+        """Context before any segment has run (zeros history by default)."""
+        del params, task, state
+        return self.empty_context()
+
+    def run_segment(self, params, gains, task, state, key) -> Segment:
+        """Run one adaptation interval with ``gains`` from ``state``."""
+        raise NotImplementedError
+
+    # -- helpers -------------------------------------------------------------------------
+    def empty_context(self) -> Context:
+        return Context(
+            history=jnp.zeros((self.history_length, self.history_dim), jnp.float32),
+            task=jnp.zeros((self.task_dim,), jnp.float32),
+        )
+
+    def invert(self, metrics):
+        """Apply 1/(1+m) to the metrics flagged in ``invert_metrics``; (..., M) -> (..., M)."""
+        mask = jnp.asarray(self.invert_metrics, bool)
+        return jnp.where(mask, 1.0 / (1.0 + metrics), metrics)
+
+    def check_gains(self, gains, where: str = "gains") -> None:
+        """Raise ValueError for concrete gains (..., G) of the wrong size, NaN or outside the box."""
+        g = np.asarray(gains)
+        if g.shape[-1:] != (self.n_gains,):
+            raise ValueError(
+                f"{where}: {self.name} expects {self.n_gains} gains ({', '.join(self.gain_names)}), got shape {g.shape}"
+            )
+        if not np.all(np.isfinite(g)):
+            raise ValueError(f"{where}: contains NaN or inf")
+        bad = ~self.gains.contains(g, atol=1e-6)
+        if np.any(bad):
+            raise ValueError(f"{where}: {int(bad.sum())} gain vector(s) outside the bounds {self.gains}")

@@ -1,0 +1,28 @@
+"""The five systems behind one registry.
+
+Each system lives in its own module (``sims/<name>.py`` or package ``sims/<name>/``) that
+defines ``make_system(**options) -> occam_jax.system.System``.  Modules are imported lazily
+so that using Branin never imports MuJoCo.
+"""
+from __future__ import annotations
+
+import importlib
+
+SYSTEMS = {
+    "branin": "sims.benchmarks:make_branin",
+    "hartmann": "sims.benchmarks:make_hartmann",
+    "racecar": "sims.racecar:make_system",
+    "quadrotor": "sims.quadrotor:make_system",
+}
+
+
+def get_system(name: str, **options):
+    """Build the system called ``name`` (one of ``SYSTEMS``) with its options."""
+    if name not in SYSTEMS:
+        raise ValueError(f"unknown system {name!r}; choose one of {sorted(SYSTEMS)}")
+    module, attr = SYSTEMS[name].split(":")
+    try:
+        factory = getattr(importlib.import_module(module), attr)
+    except ImportError as err:  # a system whose module is not there yet or misses a dependency
+        raise ValueError(f"system {name!r} is not available: {err}") from err
+    return factory(**options)

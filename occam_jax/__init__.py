@@ -1,0 +1,12 @@
+"""occam-jax: online controller-gain adaptation with meta-learned models (OCCAM), in JAX."""
+from occam_jax.adapt import AdaptConfig, Observation, adapt_gains, init_adapt_state
+from occam_jax.checkpoint import load_model, save_model
+from occam_jax.filter import Belief
+from occam_jax.model import ModelConfig, OccamModel
+from occam_jax.search import SearchConfig
+from occam_jax.system import Context, Segment, System
+
+__all__ = [
+    "AdaptConfig", "Belief", "Context", "ModelConfig", "Observation", "OccamModel", "SearchConfig", "Segment",
+    "System", "adapt_gains", "init_adapt_state", "load_model", "save_model",
+]

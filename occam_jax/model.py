@@ -37,6 +37,7 @@ class ModelConfig:
     encoder_hidden: tuple[int, ...] = ()
     latent_dim: int = 0
     cost_weights: tuple[float, ...] = ()
+    invert_metrics: tuple[bool, ...] = ()
 
     def __post_init__(self):
         if self.activation not in _ACTIVATIONS:
@@ -57,6 +58,7 @@ class ModelConfig:
             history_dim=system.history_dim,
             task_dim=system.task_dim,
             cost_weights=tuple(system.cost_weights),
+            invert_metrics=tuple(system.invert_metrics),
             **sizes,
         )
 
@@ -95,6 +97,9 @@ class BasisNet(nn.Module):
 
     def phi(self, gains, task, latent):
         c = self.config
+        lead = gains.shape[:-1]
+        task = jnp.broadcast_to(task, lead + task.shape[-1:])
+        latent = jnp.broadcast_to(latent, lead + latent.shape[-1:])
         x = jnp.concatenate([gains, task, latent], axis=-1)
         return self.body(x).reshape(x.shape[:-1] + (c.n_bases, c.n_metrics))
 
@@ -187,6 +192,11 @@ class OccamModel:
     def R(self):
         L = jnp.tril(self.r_chol)
         return L @ L.T + 1e-4 * jnp.eye(self.config.n_metrics)
+
+    def scale_metrics(self, metrics_raw):
+        """Raw metrics (..., M) -> inverted, standard-scaled targets (..., M)."""
+        mask = jnp.asarray(self.config.invert_metrics, bool)
+        return self.scalers.scale_metrics(jnp.where(mask, 1.0 / (1.0 + metrics_raw), metrics_raw))
 
     # -- features -------------------------------------------------------------------------
     def encode(self, context: Context):

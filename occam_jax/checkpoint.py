@@ -23,12 +23,12 @@ _FORMAT = "occam-jax-model/1"
 def _to_tree(x) -> dict:
     """Flat {path: array} state dict without zero-size leaves (orbax cannot store them)."""
     flat = traverse_util.flatten_dict(serialization.to_state_dict(x), sep="/")
-    return {k: v for k, v in flat.items() if getattr(v, "size", 1) > 0}
+    return {k: v for k, v in flat.items() if getattr(v, "size", 0) > 0}
 
 
 def _from_tree(template, tree: dict):
     """Inverse of ``_to_tree``: zero-size leaves come from ``template``."""
-    flat = traverse_util.flatten_dict(serialization.to_state_dict(template), sep="/")
+    flat = traverse_util.flatten_dict(serialization.to_state_dict(template), sep="/", keep_empty_nodes=True)
     flat.update(tree)
     return serialization.from_state_dict(template, traverse_util.unflatten_dict(flat, sep="/"))
 

@@ -36,6 +36,12 @@ class ExperimentConfig:
     last_k: int = 5  # Table 10: "average value over the last 5 trials"
     search: SearchConfig = SearchConfig()
     n_replay: int = 0  # facts file hint: num_replay_steps = 0
+    # robot reports
+    x_per_trial: float = 1.0  # x-axis unit of one trial in the reward curves
+    x_label: str = "trial"
+    embed_param: int = 0  # which parameter colours the weight embedding (supp. Fig. 6)
+    extras: tuple[str, ...] = ()  # extra experiments run by the eval stage (e.g. "mass_drop")
+    smoke_system_options: tuple = ()  # system options for the --smoke run (e.g. a faster backend)
 
     def model_sizes(self) -> dict:
         return dict(hidden=self.hidden, n_bases=self.n_bases, encoder_hidden=self.encoder_hidden,
@@ -45,12 +51,19 @@ class ExperimentConfig:
         return dataclasses.replace(self, **changes)
 
 
-# Shared benchmark search: 2048 uniform candidates (the original's num_search_samples hint)
-# plus previous optima with 5 jittered copies each (sigma 0.03, the car runner's values).
-# beta: optimistic start that decays to pure exploitation at the last trial (the paper does not
-# give its schedule; 1.0 -> 0.0 over 20 trials was picked on in-distribution parameters, not the
-# test set; see `make sensitivity`).
-_BENCH_SEARCH = SearchConfig(n_samples=2048, n_previous=32, n_jitter=5, jitter_std=0.03, beta0=1.0, beta_step=-0.05)
+# Benchmarks: beta schedule chosen by `python -m experiments.sensitivity` on in-distribution
+# validation parameters (results/<system>/sensitivity.md): optimistic at trial 0, linearly to
+# risk-averse at the last trial, so the last trials exploit what was learned.
+_N_TRIALS = 20
+
+
+def _linear_beta(beta0: float, beta_last: float, n_trials: int = _N_TRIALS) -> dict:
+    return dict(beta0=beta0, beta_step=(beta_last - beta0) / (n_trials - 1))
+
+
+# Search: 2048 uniform candidates (the original's num_search_samples hint) plus the previous
+# optima with 5 jittered copies each (sigma 0.03, the car runner's values).
+_SEARCH = dict(n_samples=2048, n_previous=32, n_jitter=5, jitter_std=0.03)
 
 CONFIGS = {
     "branin": ExperimentConfig(
@@ -60,14 +73,39 @@ CONFIGS = {
         # 8 tasks per Adam step at lr 1e-3 instead of one task per step at 1e-4: the same number of
         # task visits per epoch, 8x fewer sequential steps (the 2 s/epoch target).
         train=TrainConfig(phase1_epochs=50, phase2_epochs=45, phase1_lr=1e-3, phase2_lr=1e-3, tasks_per_step=8),
-        search=_BENCH_SEARCH,
+        search=SearchConfig(**_SEARCH, **_linear_beta(1.0, -1.0)),
     ),
     "hartmann": ExperimentConfig(
         system="hartmann",
         hidden=(32, 32, 32),
         n_bases=15,
         train=TrainConfig(phase1_epochs=75, phase2_epochs=45, phase1_lr=1e-3, phase2_lr=1e-3, tasks_per_step=8),
-        search=_BENCH_SEARCH,
+        search=SearchConfig(**_SEARCH, **_linear_beta(0.5, 0.0)),
+    ),
+    "quadrotor": ExperimentConfig(
+        system="quadrotor",
+        # Training ellipses up to 0.35 Hz instead of the original 0.7 Hz: at 0.7 Hz and 2.5 m radius
+        # the reference needs ~50 m/s^2, which no Crazyflie-class vehicle follows (60% of such draws
+        # crash with the nominal robot and gains; sims/quadrotor/NOTES.md).  The test ellipses
+        # (0.15-0.2 Hz) lie well inside the narrowed range.
+        system_options=(("task_max_freq", 0.35),),
+        chunk_tasks=25,
+        hidden=(64, 64, 64),
+        n_bases=15,
+        encoder_hidden=(64, 64),
+        latent_dim=15,
+        train=TrainConfig(phase1_epochs=50, phase2_epochs=40, phase1_lr=1e-3, phase2_lr=1e-3, tasks_per_step=8),
+        n_test=16,  # 15 out-of-distribution vectors + a Hummingbird-class vehicle, x 3 test ellipses
+        seeds=(0, 1, 2, 3, 4),
+        n_trials=20,  # as the real-Crazyflie runs (facts file 3.2)
+        # Robots: a mild optimism that turns risk-averse (a crash ends the run); the original's
+        # quadrotor hint was a constant +0.05 on the variance.
+        search=SearchConfig(**_SEARCH, **_linear_beta(0.1, -0.3)),
+        x_per_trial=4.0,
+        x_label="flight time (s)",
+        embed_param=0,  # mass
+        extras=("mass_drop",),
+        smoke_system_options=(("task_max_freq", 0.35), ("backend", "analytic")),
     ),
 }
 
@@ -80,4 +118,7 @@ def get_config(system: str, smoke: bool = False) -> ExperimentConfig:
     if system not in CONFIGS:
         raise ValueError(f"no experiment config for system {system!r}; choose one of {sorted(CONFIGS)}")
     cfg = CONFIGS[system]
-    return cfg.scaled(**SMOKE) if smoke else cfg
+    if not smoke:
+        return cfg
+    opts = cfg.smoke_system_options or cfg.system_options
+    return cfg.scaled(**SMOKE, system_options=opts)

@@ -95,3 +95,109 @@ def plot_training(log: list[dict], path: Path, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------
+# Robots
+def trial_rewards(ep):
+    """Per-trial reward with the paper's convention: 0 once a run has crashed. (R, S, T)."""
+    return np.where(ep.alive & ~ep.crashed, ep.reward, 0.0)
+
+
+def robot_rows(results: dict, last_k: int) -> list[dict]:
+    """Final reward (mean of the last ``last_k`` trials) and crash %, over launched runs."""
+    rows = []
+    for name, ep in results.items():
+        launched = ep.launched.reshape(-1)
+        r = trial_rewards(ep).reshape(launched.size, -1)[launched]
+        crashed = ep.crashed.reshape(launched.size, -1)[launched].any(-1)
+        final = r[:, -last_k:].mean(-1)
+        survivors = ep.reward.reshape(launched.size, -1)[launched][~crashed][:, -last_k:].mean(-1)
+        rows.append({
+            "method": name,
+            f"final reward (last {last_k}, crash = 0)": f"{final.mean():.3f} ± {final.std():.3f}",
+            "final reward (runs without crash)": f"{survivors.mean():.3f} ± {survivors.std():.3f}"
+            if survivors.size else "-",
+            "crash %": f"{100 * crashed.mean():.1f}",
+            "launched runs": int(launched.sum()),
+            "launch failures": int((~launched).sum()),
+        })
+    return rows
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_reward_curve(results: dict, path: Path, x_per_trial: float, x_label: str, title: str,
+                      baseline: str = "Nominal") -> None:
+    """Main-paper figure: per-trial reward minus the baseline's, over launched runs."""
+    plt = _plt()
+    base = trial_rewards(results[baseline])[results[baseline].launched].mean(0) if baseline in results else 0.0
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, ep in results.items():
+        r = trial_rewards(ep)[ep.launched]
+        x = x_per_trial * np.arange(1, r.shape[-1] + 1)
+        ax.plot(x, r.mean(0) - base, label=name)
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_xlabel(x_label)
+    ax.set_ylabel(f"reward - {baseline}")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_raw_metrics(results: dict, metric_names, path: Path, x_per_trial: float, x_label: str, title: str):
+    """supp. Figs. 2-4: raw metrics per trial, averaged over runs still flying (not crashed)."""
+    plt = _plt()
+    M = len(metric_names)
+    fig, axes = plt.subplots(1, M, figsize=(3.2 * M, 3.2))
+    for name, ep in results.items():
+        ok = ep.alive & ~ep.crashed & ep.launched[..., None]
+        for j, ax in enumerate(np.atleast_1d(axes)):
+            m = np.where(ok, ep.metrics[..., j], np.nan).reshape(-1, ok.shape[-1])
+            x = x_per_trial * np.arange(1, m.shape[-1] + 1)
+            with np.errstate(all="ignore"):
+                ax.plot(x, np.nanmean(m, 0), label=name)
+            ax.set_title(metric_names[j], fontsize=9)
+            ax.set_xlabel(x_label, fontsize=8)
+    np.atleast_1d(axes)[0].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def pca_2d(x: np.ndarray) -> np.ndarray:
+    """Project rows of x (N, B) onto their first two principal components (N, 2)."""
+    x = x - x.mean(0)
+    _, _, vt = np.linalg.svd(x, full_matrices=False)
+    return x @ vt[:2].T
+
+
+def plot_weight_embedding(ep, params: np.ndarray, param_index: int, param_name: str, path: Path, title: str):
+    """supp. Fig. 6: adapted basis weights (final belief mean) in 2-D, coloured by one parameter.
+
+    PCA instead of t-SNE: deterministic and needs no extra dependency; both are label-free."""
+    plt = _plt()
+    R, S = ep.launched.shape
+    w = ep.weights[:, :, -1, :].reshape(R * S, -1)
+    colour = np.repeat(params[:, param_index], S)
+    keep = ep.launched.reshape(-1)
+    z = pca_2d(w[keep])
+    fig, ax = plt.subplots(figsize=(5, 4))
+    sc = ax.scatter(z[:, 0], z[:, 1], c=colour[keep], cmap="viridis", s=12)
+    fig.colorbar(sc, label=param_name)
+    ax.set_xlabel("PC 1")
+    ax.set_ylabel("PC 2")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import report
+from experiments import extras, report, testsets
 from experiments.configs import ExperimentConfig, get_config
 from occam_jax import checkpoint, dataset
 from occam_jax.adapters import NominalAdapter, OccamAdapter
@@ -75,11 +75,7 @@ def stage_train(cfg: ExperimentConfig, root: Path, progress: bool = True, phase2
 # ---------------------------------------------------------------------------------------
 def test_set(cfg: ExperimentConfig, system):
     """Out-of-distribution parameters (every dimension outside the training box) and tasks."""
-    key = jax.random.PRNGKey(cfg.test_seed)
-    k_p, k_t = jax.random.split(key)
-    params = system.params.sample_ood(k_p, (cfg.n_test,), joint_side=system.ood_joint_side)
-    tasks = jax.vmap(system.sample_task)(jax.random.split(k_t, cfg.n_test))
-    return np.asarray(params), tasks
+    return testsets.build(cfg, system)
 
 
 def refine_search(cfg: ExperimentConfig):
@@ -95,11 +91,13 @@ def refine_search(cfg: ExperimentConfig):
 
 
 def methods(cfg: ExperimentConfig, root: Path, system) -> dict:
-    """name -> adapter, for every method whose model exists."""
+    """name -> (adapter, system it runs on), for every method whose model exists."""
     model = checkpoint.load_model(root / "model")
     phase1 = checkpoint.load_model(root / "model_phase1")
-    occam = lambda m, **kw: OccamAdapter(m, kw.pop("search", cfg.search), n_replay=cfg.n_replay,  # noqa: E731
-                                          replay_size=32 if cfg.n_replay else 0, **kw)
+
+    def occam(m, search=cfg.search, **kw):
+        return OccamAdapter(m, search, n_replay=cfg.n_replay, replay_size=32 if cfg.n_replay else 0, **kw), system
+
     out = {
         "OCCAM": occam(model),
         "OCCAM (no-meta)": occam(reset_priors(phase1)),
@@ -108,9 +106,16 @@ def methods(cfg: ExperimentConfig, root: Path, system) -> dict:
     }
     if (root / "model_nll" / "model.json").exists():
         out["OCCAM (NLL loss)"] = occam(checkpoint.load_model(root / "model_nll"))
-    if system.history_length or system.task_dim:  # robots: the fixed-gain baseline
-        out["Nominal"] = NominalAdapter(system.gains.normalise(jnp.asarray(system.nominal_gains)))
+    if is_robot(system):  # the fixed-gain baselines
+        nominal = NominalAdapter(system.gains.normalise(jnp.asarray(system.nominal_gains)))
+        out["Nominal"] = (nominal, system)
+        if system.name == "quadrotor":  # L1-adaptive = nominal gains on the L1-augmented controller
+            out["L1-adaptive"] = (nominal, get_system(cfg.system, **{**dict(cfg.system_options), "controller": "l1"}))
     return out
+
+
+def is_robot(system) -> bool:
+    return system.name not in ("branin", "hartmann")
 
 
 def slug(name: str) -> str:
@@ -136,7 +141,7 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "test_params.json").write_text(json.dumps(dict(names=system.params.names, params=params.tolist())))
     results = {}
-    for name, adapter in methods(cfg, root, system).items():
+    for name, (adapter, method_system) in methods(cfg, root, system).items():
         if only and name not in only:
             continue
         path = out_dir / f"{slug(name)}.npz"
@@ -144,14 +149,35 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
             results[name] = load_episode(path)
             continue
         t0 = time.time()
-        ep = evaluate(system, adapter, model.scalers, params, tasks, list(cfg.seeds), cfg.n_trials,
+        ep = evaluate(method_system, adapter, model.scalers, params, tasks, list(cfg.seeds), cfg.n_trials,
                       progress=progress, desc=name)
         save_episode(path, ep)
         results[name] = ep
         print(f"[eval] {name}: {params.shape[0]} x {len(cfg.seeds)} runs x {cfg.n_trials} trials, "
               f"{time.time() - t0:.1f} s")
-    write_reports(cfg, root, system, results)
+    if is_robot(system):
+        write_robot_reports(cfg, root, system, results, params)
+        for extra in cfg.extras:
+            extras.run(extra, cfg, root, system, methods(cfg, root, system), model.scalers, progress)
+    else:
+        write_reports(cfg, root, system, results)
     return results
+
+
+def write_robot_reports(cfg: ExperimentConfig, root: Path, system, results: dict, params) -> None:
+    main = {k: v for k, v in results.items() if k != "OCCAM + refine"}
+    md = report.write_table(report.robot_rows(main, cfg.last_k), root / "table",
+                            f"{system.name}: out-of-distribution test set, {len(cfg.seeds)} seeds")
+    report.write_table(report.robot_rows({k: results[k] for k in ("OCCAM", "OCCAM + refine")}, cfg.last_k),
+                       root / "search", f"{system.name}: random search vs + gradient refinement (equal budget)")
+    report.plot_reward_curve(main, root / "reward_curve.png", cfg.x_per_trial, cfg.x_label,
+                             f"{system.name}: reward minus Nominal (out of distribution)")
+    report.plot_raw_metrics(main, system.metric_names, root / "raw_metrics.png", cfg.x_per_trial, cfg.x_label,
+                            f"{system.name}: raw metrics of runs not crashed")
+    name = system.params.names[cfg.embed_param]
+    report.plot_weight_embedding(results["OCCAM"], params, cfg.embed_param, name, root / "weight_embedding.png",
+                                 f"{system.name}: adapted basis weights (PCA), coloured by {name}")
+    print(md)
 
 
 def write_reports(cfg: ExperimentConfig, root: Path, system, results: dict) -> None:

@@ -37,9 +37,9 @@ def make_task_generator(system: System, points_per_task: int):
         k_task, k_init, k_g0, k_g1, k_s0, k_s1 = jax.random.split(key, 6)
         task = system.sample_task(k_task)
         state = system.init_state(params, task, k_init)
-        g0 = system.gains.sample(k_g0)
-        g1 = system.gains.sample(k_g1)
-        first = system.run_segment(params, g0, task, state, k_s0)
+        g0 = system.sample_gains(k_g0)
+        g1 = system.sample_gains(k_g1)
+        first = system.run_initial(params, g0, task, state, k_s0)
         second = system.run_segment(params, g1, task, first.state, k_s1)
         return dict(
             gains=g1,
@@ -141,8 +141,9 @@ def validate(data: dict, system: System, where: str = "dataset") -> None:
     for k in ("gains", "metrics", "history", "task"):
         if not np.all(np.isfinite(data[k][good])):
             raise ValueError(f"{where}: field {k!r} has NaN/inf in points marked valid")
-    if good.mean() < 0.5:
-        raise ValueError(f"{where}: only {good.mean():.0%} of points are valid; check the system's nominal behaviour")
+    if good.mean() < 0.05:
+        raise ValueError(f"{where}: only {good.mean():.1%} of points are valid (initial segment survived); "
+                         "check the system's gain box and task distribution")
 
 
 def _readable(path: Path) -> bool:

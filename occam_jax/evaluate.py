@@ -47,7 +47,7 @@ def run_episode(system: System, adapter, scalers: Scalers, n_trials: int, params
     k_init, k_seg0, k_adapter, k_loop = jax.random.split(key, 4)
     state = system.init_state(params, task, k_init)
     nominal = jnp.asarray(system.nominal_gains, jnp.float32)
-    first = system.run_segment(params, nominal, task, state, k_seg0)
+    first = system.run_initial(params, nominal, task, state, k_seg0)
     a_state = adapter.init(first.context, k_adapter)
     schedule = jnp.broadcast_to(params, (n_trials,) + params.shape) if param_schedule is None else param_schedule
 

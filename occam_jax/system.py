@@ -211,6 +211,14 @@ class System:
         """Run one adaptation interval with ``gains`` from ``state``."""
         raise NotImplementedError
 
+    def run_initial(self, params, gains, task, state, key) -> Segment:
+        """The warm-up segment that produces the first history (default: one normal segment)."""
+        return self.run_segment(params, gains, task, state, key)
+
+    def sample_gains(self, key) -> jax.Array:
+        """Random gains (G,) for dataset generation (default: uniform in the gain box)."""
+        return self.gains.sample(key)
+
     # -- helpers -------------------------------------------------------------------------
     def empty_context(self) -> Context:
         return Context(

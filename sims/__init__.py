@@ -13,6 +13,7 @@ SYSTEMS = {
     "hartmann": "sims.benchmarks:make_hartmann",
     "racecar": "sims.racecar:make_system",
     "quadrotor": "sims.quadrotor:make_system",
+    "quadruped": "sims.quadruped:make_system",
 }
 
 

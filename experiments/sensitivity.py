@@ -1,0 +1,70 @@
+"""Sensitivity of OCCAM to the uncertainty-weight schedule beta_t = beta0 + t * beta_step.
+
+The paper does not give its schedule, so we choose it here on *in-distribution validation*
+parameters (drawn from the training box with their own seed, never the test set) and report
+the test-set numbers beside them for transparency.  Writes results/<system>/sensitivity.{md,csv}.
+
+    python -m experiments.sensitivity --system branin
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import report
+from experiments.configs import get_config
+from experiments.run import system_of, test_set
+from occam_jax import checkpoint
+from occam_jax.adapters import OccamAdapter
+from occam_jax.evaluate import evaluate
+
+BETA0 = (0.0, 0.5, 1.0, 2.0)
+BETA_END = (0.0, -0.5, -1.0)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.sensitivity")
+    ap.add_argument("--system", default="branin")
+    ap.add_argument("--results", default="results")
+    ap.add_argument("--seeds", type=int, default=3)
+    args = ap.parse_args(argv)
+    cfg = get_config(args.system)
+    root = Path(args.results) / args.system
+    system = system_of(cfg)
+    model = checkpoint.load_model(root / "model")
+    val_params = np.asarray(system.params.sample_train(jax.random.PRNGKey(999), (cfg.n_test,)))
+    val_tasks = jax.vmap(system.sample_task)(jax.random.split(jax.random.PRNGKey(998), cfg.n_test))
+    test_params, test_tasks = test_set(cfg, system)
+    seeds = list(range(100, 100 + args.seeds))
+    scale = report.BENCH_SCALE.get(system.name, 1.0)
+    rows = []
+    for b0 in BETA0:
+        for b1 in BETA_END:
+            step = (b1 - b0) / max(cfg.n_trials - 1, 1)
+            adapter = OccamAdapter(model, dataclasses.replace(cfg.search, beta0=b0, beta_step=step))
+            row = dict(beta0=b0, beta_last=b1)
+            for name, (p, t) in dict(validation=(val_params, val_tasks), test=(test_params, test_tasks)).items():
+                ep = evaluate(system, adapter, model.scalers, p, t, seeds, cfg.n_trials, progress=False)
+                final = ep.metrics[..., -cfg.last_k:, 0].mean(-1) * scale
+                row[f"{name} last-{cfg.last_k}"] = f"{final.mean():.3g} ± {final.std():.3g}"
+                row[f"_{name}"] = float(final.mean())
+            rows.append(row)
+            print(row)
+    best = min(rows, key=lambda r: r["_validation"])
+    for r in rows:
+        r["chosen"] = "<-" if r is best else ""
+        r.pop("_validation"), r.pop("_test")
+    md = report.write_table(rows, root / "sensitivity",
+                            f"{system.name}: beta schedule (linear beta0 -> beta_last over {cfg.n_trials} trials), "
+                            f"chosen on validation")
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

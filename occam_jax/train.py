@@ -203,11 +203,12 @@ def validation_losses(model: OccamModel, data: TrainData) -> dict:
 
 # ---------------------------------------------------------------------------------------
 def fit(model: OccamModel, train: TrainData, val: TrainData, cfg: TrainConfig, ckpt_dir=None,
-        progress: bool = True):
+        progress: bool = True, until_epoch: int | None = None):
     """Run phase 1 then phase 2, checkpointing every ``cfg.checkpoint_every`` epochs.
 
     Returns (final model, phase-1 model (for the no-meta ablation), log: list of dicts).
-    Resumes from the latest checkpoint in ``ckpt_dir`` if there is one.
+    Resumes from the latest checkpoint in ``ckpt_dir`` if there is one; ``until_epoch`` stops
+    early (a time-boxed run that a later call resumes).
     """
     from tqdm.auto import tqdm
 
@@ -228,29 +229,31 @@ def fit(model: OccamModel, train: TrainData, val: TrainData, cfg: TrainConfig, c
         phase1_model = state["phase1_model"] if epoch >= cfg.phase1_epochs else None
         opt_state = state["opt1"] if epoch < cfg.phase1_epochs else state["opt2"]
 
+    stop = total if until_epoch is None else min(until_epoch, total)
     bar = tqdm(total=total, initial=epoch, desc="train", unit="epoch", disable=not progress)
-    while epoch < total:
+    while epoch < stop:
         phase = 1 if epoch < cfg.phase1_epochs else 2
-        if phase == 2 and phase1_model is None:  # the switch: keep phase 1's result, reset priors
-            phase1_model = model
-            model = reset_priors(model)
-            opt_state = opts[2].init(trainable(model, 2))
         end = cfg.phase1_epochs if phase == 1 else total
-        n = min(cfg.checkpoint_every, end - epoch)
+        n = min(cfg.checkpoint_every, end - epoch, stop - epoch)
         model, opt_state, key, losses = runners[phase](model, opt_state, key, train, n_epochs=n)
         epoch += n
         val_losses = {k: float(v) for k, v in validation_losses(model, val).items()}
         log.append(dict(epoch=epoch, phase=phase, train_loss=float(losses[-1]), **val_losses))
+        if phase == 1 and epoch == cfg.phase1_epochs and cfg.phase2_epochs > 0:
+            # the switch: keep phase 1's result (no-meta uses it), prior mean = shared weights
+            phase1_model = model
+            model = reset_priors(model)
+            opt_state = opts[2].init(trainable(model, 2))
         bar.update(n)
         bar.set_postfix(phase=phase, loss=f"{float(losses[-1]):.4f}")
         if manager is not None:
-            p1 = phase1_model if phase1_model is not None else model
-            opt1 = opt_state if phase == 1 else opts[1].init(trainable(model, 1))
-            opt2 = opt_state if phase == 2 else opts[2].init(trainable(model, 2))
-            manager.save(epoch, dict(model=model, phase1_model=p1, opt1=opt1, opt2=opt2, key=key),
+            in_phase2 = epoch >= cfg.phase1_epochs
+            manager.save(epoch, dict(model=model, phase1_model=phase1_model if in_phase2 else model,
+                                     opt1=opts[1].init(trainable(model, 1)) if in_phase2 else opt_state,
+                                     opt2=opt_state if in_phase2 else opts[2].init(trainable(model, 2)), key=key),
                          dict(epoch=epoch, log=log))
     bar.close()
-    if phase1_model is None:  # no phase 2 requested
+    if phase1_model is None:  # no phase 2 (yet)
         phase1_model = model
     return model, phase1_model, log
 

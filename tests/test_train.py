@@ -52,17 +52,18 @@ def test_missing_and_corrupt_checkpoints_raise_clear_errors(tiny_branin, tmp_pat
         checkpoint.load_model(path)
 
 
-def test_interrupted_training_resumes_to_the_same_model(tiny_branin, tmp_path):
+@pytest.mark.parametrize("stop", [2, 3])  # at the phase-1/phase-2 boundary, and inside phase 2
+def test_interrupted_training_resumes_to_the_same_model(tiny_branin, tmp_path, stop):
     t = tiny_branin
     cfg = TrainConfig(phase1_epochs=2, phase2_epochs=2, checkpoint_every=1)
-    full, _, _ = fit(t["model0"], t["train"], t["val"], cfg, ckpt_dir=tmp_path / "a", progress=False)
-    # "interrupt" after 3 epochs: train a run that stops there, then resume in a new call
-    short = TrainConfig(phase1_epochs=2, phase2_epochs=1, checkpoint_every=1)
-    fit(t["model0"], t["train"], t["val"], short, ckpt_dir=tmp_path / "b", progress=False)
-    resumed, _, log = fit(t["model0"], t["train"], t["val"], cfg, ckpt_dir=tmp_path / "b", progress=False)
+    full, full_p1, _ = fit(t["model0"], t["train"], t["val"], cfg, ckpt_dir=tmp_path / "a", progress=False)
+    fit(t["model0"], t["train"], t["val"], cfg, ckpt_dir=tmp_path / "b", progress=False, until_epoch=stop)
+    resumed, resumed_p1, log = fit(t["model0"], t["train"], t["val"], cfg, ckpt_dir=tmp_path / "b",
+                                   progress=False)
     assert [r["epoch"] for r in log] == [1, 2, 3, 4]
-    for x, y in zip(jax.tree.leaves(full), jax.tree.leaves(resumed)):
-        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+    for a, b in ((full, resumed), (full_p1, resumed_p1)):
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
 
 
 def test_nll_loss_option_trains(tiny_branin, tmp_path):

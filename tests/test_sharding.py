@@ -1,0 +1,44 @@
+"""Dataset generation and evaluation give the same numbers on 1 and on 4 (forced CPU) devices."""
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+SCRIPT = textwrap.dedent("""
+    import sys, jax, jax.numpy as jnp, numpy as np
+    sys.path.insert(0, {root!r})
+    from sims import get_system
+    from occam_jax import dataset
+    from occam_jax.adapters import OccamAdapter
+    from occam_jax.evaluate import evaluate
+    from occam_jax.model import ModelConfig, fit_scalers, init_model
+    from occam_jax.search import SearchConfig
+    s = get_system("hartmann")
+    data = dataset.load(dataset.generate(s, {out!r} + "/ds", 10, 8, seed=1, chunk_tasks=10, progress=False), s)
+    sc = fit_scalers(s, jnp.asarray(data["metrics"]), data["history"], data["task"])
+    m = init_model(ModelConfig.for_system(s, hidden=(8,), n_bases=3), sc, jax.random.PRNGKey(0))
+    ad = OccamAdapter(m, SearchConfig(n_samples=64, n_previous=4, beta0=0.5))
+    params = s.params.sample_ood(jax.random.PRNGKey(2), (3,))
+    ep = evaluate(s, ad, sc, params, jnp.zeros((3, 0)), [0, 1, 2], 4, progress=False)
+    np.savez({out!r} + "/out.npz", metrics=data["metrics"], gains=data["gains"], eval_gains=ep.gains,
+             eval_reward=ep.reward, n=len(jax.devices()))
+""")
+
+
+def _run(tmp_path, devices):
+    out = tmp_path / f"d{devices}"
+    out.mkdir()
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
+    subprocess.run([sys.executable, "-c", SCRIPT.format(root=root, out=str(out))], env=env, check=True,
+                   timeout=600)
+    return np.load(out / "out.npz")
+
+
+def test_one_and_four_devices_agree(tmp_path):
+    one, four = _run(tmp_path, 1), _run(tmp_path, 4)
+    assert int(one["n"]) == 1 and int(four["n"]) == 4
+    for k in ("metrics", "gains", "eval_gains", "eval_reward"):
+        np.testing.assert_allclose(one[k], four[k], rtol=1e-5, atol=1e-6, err_msg=k)

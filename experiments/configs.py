@@ -82,6 +82,23 @@ CONFIGS = {
         train=TrainConfig(phase1_epochs=75, phase2_epochs=45, phase1_lr=1e-3, phase2_lr=1e-3, tasks_per_step=8),
         search=SearchConfig(**_SEARCH, **_linear_beta(0.5, 0.0)),
     ),
+    "racecar": ExperimentConfig(
+        system="racecar",
+        chunk_tasks=25,
+        hidden=(32, 32, 32),
+        n_bases=5,
+        encoder_hidden=(32, 32),
+        latent_dim=15,
+        train=TrainConfig(phase1_epochs=40, phase2_epochs=55, phase1_lr=1e-3, phase2_lr=1e-3, tasks_per_step=8),
+        n_test=16,  # x 6 test tracks (seeds 10001-10006), as the original ood_tasks_4
+        seeds=(0, 1, 2),
+        n_trials=20,  # 20 segments of 75 waypoints = 5 laps
+        search=SearchConfig(**_SEARCH, **_linear_beta(0.1, -0.3)),
+        x_per_trial=75 / 300,
+        x_label="laps driven",
+        embed_param=2,  # friction limit
+        extras=("friction_sweep", "drifting_grip"),
+    ),
     "quadrotor": ExperimentConfig(
         system="quadrotor",
         # Training ellipses up to 0.35 Hz instead of the original 0.7 Hz: at 0.7 Hz and 2.5 m radius

@@ -2,6 +2,10 @@
 
 * ``mass_drop`` (quadrotor, supp. Fig. 7 in simulation): a 5 g mass on the nominal Crazyflie,
   from the start or added half-way; position error per segment for Nominal, L1 and OCCAM.
+* ``friction_sweep`` (race car, supp. Fig. 5): friction limit from 200 to 500 at nominal size and
+  power on 3 tracks, one vmapped call; OCCAM's final adapted gains against friction.
+* ``drifting_grip`` (race car): the friction limit drifts over the laps (500, 480, 440, 380, 320,
+  280, 500, 500); reward per segment for OCCAM, context-only and Nominal.
 """
 from __future__ import annotations
 
@@ -64,4 +68,77 @@ def mass_drop(cfg, root: Path, system, methods: dict, scalers, progress: bool = 
     print(report.write_table(rows, root / "mass_drop", "quadrotor: 5 g mass on the nominal Crazyflie (supp. Fig. 7)"))
 
 
-EXTRAS = {"mass_drop": mass_drop}
+SWEPT_FRICTION = (200.0, 210.0, 240.0, 300.0, 400.0, 460.0, 480.0, 500.0)
+GRIP_PER_LAP = (500.0, 480.0, 440.0, 380.0, 320.0, 280.0, 500.0, 500.0)
+
+
+def _car_tracks(system, n: int):
+    from sims.racecar import TEST_TRACK_SEEDS
+
+    return system.tasks(list(TEST_TRACK_SEEDS[:n]))
+
+
+def friction_sweep(cfg, root: Path, system, methods: dict, scalers, progress: bool = True) -> None:
+    from experiments.testsets import cross
+    from sims.racecar import NOMINAL_PARAMS
+
+    base = np.asarray(NOMINAL_PARAMS, np.float32)
+    params = np.stack([np.concatenate([base[:2], [mu]]).astype(np.float32) for mu in SWEPT_FRICTION])
+    p, tasks = cross(params, _car_tracks(system, 3))
+    adapter, method_system = methods["OCCAM"]
+    ep = evaluate(method_system, adapter, scalers, p, tasks, list(cfg.seeds), cfg.n_trials, progress=progress,
+                  desc="friction sweep")
+    final = ep.gains[:, :, -1, :].reshape(len(SWEPT_FRICTION), -1, system.n_gains)  # (F, tracks*seeds, G)
+    ok = (~ep.crashed.any(-1)).reshape(len(SWEPT_FRICTION), -1)
+    mean = np.stack([final[i][ok[i]].mean(0) if ok[i].any() else np.full(system.n_gains, np.nan)
+                     for i in range(len(SWEPT_FRICTION))])
+    plt = report._plt()
+    fig, axes = plt.subplots(2, 3, figsize=(11, 6))
+    for j, ax in enumerate(axes.reshape(-1)[: system.n_gains]):
+        ax.plot(SWEPT_FRICTION, mean[:, j], marker="o")
+        ax.axvspan(*system.params.train.low[2:3], *system.params.train.high[2:3], alpha=0.1, color="g")
+        ax.set_title(system.gain_names[j])
+        ax.set_xlabel("friction limit")
+    fig.suptitle("race car: OCCAM's final gains vs friction (shaded: training range)")
+    fig.tight_layout()
+    fig.savefig(root / "friction_sweep.png", dpi=120)
+    plt.close(fig)
+    rows = [dict(friction=mu, **{g: f"{mean[i, j]:.3g}" for j, g in enumerate(system.gain_names)},
+                 **{"runs without crash": int(ok[i].sum())}) for i, mu in enumerate(SWEPT_FRICTION)]
+    print(report.write_table(rows, root / "friction_sweep", "race car: final adapted gains vs friction (supp. Fig. 5)"))
+
+
+def drifting_grip(cfg, root: Path, system, methods: dict, scalers, progress: bool = True,
+                  segments_per_lap: int = 4) -> None:
+    from sims.racecar import NOMINAL_PARAMS
+
+    base = np.asarray(NOMINAL_PARAMS, np.float32)
+    schedule = np.stack([np.concatenate([base[:2], [mu]]) for mu in GRIP_PER_LAP for _ in range(segments_per_lap)])
+    n_trials = schedule.shape[0]
+    start = schedule[0]
+    tasks = _car_tracks(system, 1)
+    plt = report._plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    rows = []
+    for name in ("OCCAM", "OCCAM (context-only)", "Nominal"):
+        adapter, method_system = methods[name]
+        ep = evaluate(method_system, adapter, scalers, start[None].astype(np.float32), tasks, list(cfg.seeds),
+                      n_trials, progress=progress, desc=f"drifting grip: {name}",
+                      param_schedules=schedule[None].astype(np.float32))
+        r = report.trial_rewards(ep)[0]  # (S, T)
+        ax.plot(np.arange(1, n_trials + 1) / segments_per_lap, r.mean(0), marker=".", label=name)
+        rows.append(dict(method=name, **{"mean reward per segment": f"{r.mean():.3f}",
+                                         "crash %": f"{100 * ep.crashed.any(-1).mean():.0f}"}))
+    ax2 = ax.twinx()
+    ax2.step(np.arange(1, n_trials + 1) / segments_per_lap, schedule[:, 2], "k--", where="post", lw=0.8)
+    ax2.set_ylabel("friction limit (dashed)")
+    ax.set_xlabel("laps driven")
+    ax.set_ylabel("reward per segment")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(root / "drifting_grip.png", dpi=120)
+    plt.close(fig)
+    print(report.write_table(rows, root / "drifting_grip", "race car: drifting grip over the laps"))
+
+
+EXTRAS = {"mass_drop": mass_drop, "friction_sweep": friction_sweep, "drifting_grip": drifting_grip}

@@ -51,6 +51,10 @@ def build(cfg, system):
         params = ood_params(system, cfg.n_test - 1, k_p)
         params = np.concatenate([params, np.asarray([HUMMINGBIRD], np.float32)])
         return cross(params, fixed_test_tasks())
+    if system.name == "racecar":
+        from sims.racecar import TEST_TRACK_SEEDS
+
+        return cross(ood_params(system, cfg.n_test, k_p), system.tasks(list(TEST_TRACK_SEEDS)))
     if hasattr(system, "test_tasks"):  # robots that ship their own fixed test tasks
         params = ood_params(system, cfg.n_test, k_p)
         return cross(params, system.test_tasks())

@@ -1,0 +1,75 @@
+"""The evaluation loop's crash semantics and the robot table, on a toy system with known answers."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import report
+from occam_jax.adapters import NominalAdapter, OccamAdapter
+from occam_jax.evaluate import Episode, evaluate
+from occam_jax.model import ModelConfig, Scalers, init_model
+from occam_jax.search import SearchConfig
+from occam_jax.system import Box, Context, ParamSpace, Segment, System
+
+
+@dataclasses.dataclass(frozen=True)
+class CountingSystem(System):
+    """metric = (g - theta)^2 plus the segment count; crashes on segment ``crash_at`` (0 = initial)."""
+
+    crash_at: int = 3
+
+    def init_state(self, params, task, key):
+        return jnp.zeros((), jnp.int32)
+
+    def run_segment(self, params, gains, task, state, key):
+        m = jnp.stack([(gains[0] - params[0]) ** 2, state.astype(jnp.float32)])
+        ctx = Context(jnp.full((2, 1), state.astype(jnp.float32)), jnp.zeros((0,)))
+        return Segment(m, ctx, state + 1, state == self.crash_at)
+
+
+SYSTEM = CountingSystem(
+    name="counting", params=ParamSpace(("theta",), Box((0.4,), (0.6,)), Box((0.0,), (1.0,))),
+    gain_names=("g",), gains=Box((0.0,), (1.0,)), nominal_gains=(0.5,), metric_names=("err", "count"),
+    invert_metrics=(True, False), cost_weights=(1.0, 0.0), history_length=2, history_names=("count",))
+SCALERS = Scalers(jnp.zeros(1), jnp.ones(1), jnp.zeros(2), jnp.ones(2), jnp.zeros(1), jnp.full(1, 10.0),
+                  jnp.zeros(()), jnp.ones(()))
+
+
+def test_a_crash_ends_the_run_and_is_never_observed():
+    cfg = ModelConfig.for_system(SYSTEM, hidden=(8,), n_bases=3, encoder_hidden=(4,), latent_dim=2)
+    model = init_model(cfg, SCALERS, jax.random.PRNGKey(0))
+    adapter = OccamAdapter(model, SearchConfig(n_samples=16, n_previous=4))
+    ep = evaluate(SYSTEM, adapter, SCALERS, np.full((1, 1), 0.5, np.float32), jnp.zeros((1, 0)), [0], 6,
+                  progress=False)
+    # trial t runs segment t+1; segment 3 (trial 2) crashes
+    np.testing.assert_array_equal(ep.alive[0, 0], [True, True, True, False, False, False])
+    np.testing.assert_array_equal(ep.crashed[0, 0], [False, False, True, False, False, False])
+    assert ep.launched[0, 0]
+    w = ep.weights[0, 0]
+    assert not np.allclose(w[0], w[1]) and not np.allclose(w[1], w[2])  # trials 0 and 1 were observed
+    for t in range(3, 6):  # the crashed trial and everything after it: no update
+        np.testing.assert_array_equal(w[t], w[2])
+    # the history the model saw is the real segment log: the count of the segment before
+    np.testing.assert_array_equal(ep.metrics[0, 0, :, 1], np.arange(1, 7))
+
+
+def test_launch_failure_is_reported():
+    s = dataclasses.replace(SYSTEM, crash_at=0)
+    ep = evaluate(s, NominalAdapter(jnp.asarray([0.5])), SCALERS, np.full((2, 1), 0.5, np.float32),
+                  jnp.zeros((2, 0)), [0, 1], 3, progress=False)
+    assert not ep.launched.any() and not ep.alive.any()
+
+
+def test_robot_table_counts_crashes_and_zeroes_crashed_rewards():
+    T = 4
+    alive = np.array([[[1, 1, 1, 1]], [[1, 1, 0, 0]]], bool)
+    crashed = np.array([[[0, 0, 0, 0]], [[0, 1, 0, 0]]], bool)
+    reward = np.array([[[1.0, 2.0, 3.0, 4.0]], [[5.0, 6.0, 7.0, 8.0]]])
+    z = np.zeros((2, 1, T, 1))
+    ep = Episode(z, z, reward, reward, reward, crashed, alive, z, np.ones((2, 1), bool))
+    row = report.robot_rows({"m": ep}, last_k=2)[0]
+    assert row["crash %"] == "50.0"
+    # run 1: (3+4)/2 = 3.5; run 2 crashed in trial 1, so its last two count 0 -> mean 1.75
+    assert row["final reward (last 2, crash = 0)"].startswith("1.750")
+    assert row["final reward (runs without crash)"].startswith("3.500")

@@ -1,0 +1,208 @@
+"""The race car as an OCCAM System: one adaptation interval = 75 waypoints of driving.
+
+Tasks are :class:`sims.racecar.track.Track` pytrees (one track each, fixed shapes), so a batch of
+tasks is the same pytree with a leading axis and ``jax.vmap`` maps over cars, gains and tracks.
+The track bank is not a field of the (hashable) system: ``task_bank()`` builds it from
+``bank_start``/``bank_size`` on first use and caches it.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from occam_jax.system import Box, Context, ParamSpace, Segment, System
+from sims.racecar import controller as ctl
+from sims.racecar import dynamics as dyn
+from sims.racecar import track as trk
+
+PARAM_NAMES = ("size", "engine_power", "friction_limit")
+TRAIN_BOX = Box((0.01, 2.5e4, 250.0), (0.03, 4.5e4, 450.0))
+FULL_BOX = Box((0.005, 2.0e4, 200.0), (0.04, 5.0e4, 500.0))
+NOMINAL_PARAMS = (0.02, 4.0e4, 400.0)
+HISTORY_NAMES = ("speed", "yaw_rate", "lateral_error", "steer", "gas", "brake")
+TASK_DS = 3
+TEST_TRACK_SEEDS = (10001, 10002, 10003, 10004, 10005, 10006)
+
+
+class SimState(NamedTuple):
+    """Reset-free simulator state of one car.
+
+    car: dynamics.CarState; idx () int32 nearest waypoint, unbounded (counts laps);
+    hist (6, H) ring buffer of the last H logged rows, feature-major (column steps % H is
+    written next); steps () int32 rows logged so far.
+    """
+
+    car: dyn.CarState
+    idx: jax.Array
+    hist: jax.Array
+    steps: jax.Array
+
+
+def _history(st: SimState) -> jax.Array:
+    """(H, 6) the ring buffer in time order (oldest first; zeros first if fewer than H steps)."""
+    h = st.hist.shape[1]
+    return jnp.roll(st.hist, -jnp.mod(st.steps, h), axis=1).T
+
+
+@dataclasses.dataclass(frozen=True)
+class RaceCar(System):
+    """2-D race car (CarRacing physics, re-derived) with the cone-following PD controller.
+
+    Options: ``braking`` "curvature" (supp rule, default) or "steer" (original code);
+    ``bank_start``/``bank_size`` the seeds of the training-track bank (seeds start .. start+size-1);
+    ``segment_length`` waypoints per interval; ``max_steps`` step cap per interval;
+    ``crash_distance`` |lateral error| that counts as a crash; ``slip_metric`` "skid"
+    (|F| > 2 mu_eff on any wheel, as the original) or "slip" (|F| > mu_eff, saturated).
+    """
+
+    name: str = "racecar"
+    params: ParamSpace = ParamSpace(PARAM_NAMES, TRAIN_BOX, FULL_BOX)
+    gain_names: tuple[str, ...] = ctl.GAIN_NAMES
+    gains: Box = Box(ctl.GAIN_LOW, ctl.GAIN_HIGH)
+    nominal_gains: tuple[float, ...] = ctl.NOMINAL
+    metric_names: tuple[str, ...] = ("tracking_error", "slip_fraction", "speed")
+    invert_metrics: tuple[bool, ...] = (True, True, False)
+    cost_weights: tuple[float, ...] = (0.8, 0.1, 0.1)
+    history_length: int = 25
+    history_names: tuple[str, ...] = HISTORY_NAMES
+    task_dim: int = 25
+    ood_joint_side: bool = False
+    braking: str = "curvature"
+    bank_start: int = 0
+    bank_size: int = 1024
+    segment_length: int = 75
+    max_steps: int = 1500
+    crash_distance: float = 15.0
+    slip_metric: str = "skid"
+
+    def __post_init__(self):
+        if self.braking not in ctl.BRAKING_RULES:
+            raise ValueError(f"braking must be one of {ctl.BRAKING_RULES}, got {self.braking!r}")
+        if self.slip_metric not in ("skid", "slip"):
+            raise ValueError(f"slip_metric must be 'skid' or 'slip', got {self.slip_metric!r}")
+        if self.segment_length % TASK_DS or self.task_dim != self.segment_length // TASK_DS:
+            raise ValueError("task_dim must equal segment_length // 3 (segment_length a multiple of 3)")
+        if self.bank_size < 1:
+            raise ValueError("bank_size must be >= 1")
+
+    # -- tasks ---------------------------------------------------------------------------
+    def task_bank(self) -> trk.Track:
+        """Training tracks, Track with leading axis bank_size (cached, deterministic by seed)."""
+        return trk.track_bank(self.bank_start, self.bank_size)
+
+    def tasks(self, seeds) -> trk.Track:
+        """Tracks of explicit seeds (e.g. TEST_TRACK_SEEDS), leading axis len(seeds)."""
+        return jax.tree.map(jnp.asarray, trk.make_tracks(seeds))
+
+    def sample_task(self, key) -> trk.Track:
+        bank = self.task_bank()
+        return trk.take(bank, jax.random.randint(key, (), 0, self.bank_size))
+
+    # -- episode -------------------------------------------------------------------------
+    def init_state(self, params, task: trk.Track, key=None) -> SimState:
+        """At rest on waypoint 0, heading along the track (gym's spawn)."""
+        del key
+        cp = dyn.car_params(params)
+        car = dyn.rest_state(cp, task.x[0], task.y[0], task.beta0)
+        return SimState(car, jnp.int32(0), jnp.zeros((6, self.history_length), jnp.float32), jnp.int32(0))
+
+    def task_features(self, task: trk.Track, idx) -> jax.Array:
+        """(task_dim,) curvature features of the next segment_length waypoints from ``idx``."""
+        return trk.curvature_features(task, idx, self.segment_length, TASK_DS)
+
+    def initial_context(self, params, task, state: SimState) -> Context:
+        del params
+        return Context(history=_history(state), task=self.task_features(task, state.idx))
+
+    @staticmethod
+    def _segment_start(cp, task, state: SimState):
+        """Controller memory at a segment start: (target, tx, ty, lat).  The target starts 5
+        waypoints past the nearest one, and lat (its lateral offset) seeds the D term."""
+        px, py = dyn.hull_origin(cp, state.car)
+        target = trk.locate_on(task, px, py, state.idx)[0] + 5
+        tx, ty = trk.waypoint(task, target)
+        return target, tx, ty, ctl.target_lateral(tx, ty, px, py, *dyn.forward(state.car.angle))
+
+    def _step(self, cp, gains, task, sim: SimState, ctrl):
+        """One control + physics step.  ctrl = (target, tx, ty, lat_prev); returns
+        (sim, ctrl, log) with log a dict of () values."""
+        target, tx, ty, lat_prev = ctrl
+        car = sim.car
+        px, py = dyn.hull_origin(cp, car)
+        fx, fy = dyn.forward(car.angle)
+        ids, cols = trk.view(task, sim.idx)
+        idx, e, (nx, ny), curv = trk.locate(ids, cols, px, py)
+        wx, wy = dyn.wheel_world(cp, car)
+        on_road = jnp.abs(e + (wx - px) * nx + (wy - py) * ny) < trk.HALF_WIDTH
+        target, tx, ty, lat = ctl.cone_target(ids, cols, px, py, fx, fy, target, tx, ty)
+        speed = dyn.speed(car)
+        steer, gas, brake = ctl.act(gains, lat, lat_prev, speed, curv, self.braking)
+        new_car, info = dyn.step(cp, car, steer, gas, brake, on_road)
+        row = jnp.stack([speed, car.ang_vel, e, steer, gas, brake])
+        h = sim.hist.shape[1]
+        hist = jax.lax.dynamic_update_slice(sim.hist, row[:, None], (0, jnp.mod(sim.steps, h)))
+        log = dict(speed=speed, yaw_rate=car.ang_vel, lateral_error=e, steer=steer, gas=gas, brake=brake,
+                   skid=info.skid.any(), slip=info.slip.any(), on_road=on_road.all(), curv=curv,
+                   target=target, idx=idx, lat=lat, x=px, y=py)
+        return SimState(new_car, idx, hist, sim.steps + 1), (target, tx, ty, lat), log
+
+    def rollout(self, params, gains, task: trk.Track, state: SimState, n_steps: int):
+        """Diagnostics: ``n_steps`` steps with the controller of a segment started at ``state``,
+        ignoring the segment end; returns (state, log) with log values stacked over time (n_steps,)."""
+        gains = jnp.asarray(gains, jnp.float32)
+        cp = dyn.car_params(params)
+
+        def f(c, _):
+            sim, ctrl, log = self._step(cp, gains, task, *c)
+            return (sim, ctrl), log
+
+        (sim, _), log = jax.lax.scan(f, (state, self._segment_start(cp, task, state)), None, length=n_steps)
+        return sim, log
+
+    def run_segment(self, params, gains, task: trk.Track, state: SimState, key=None) -> Segment:
+        """Drive until the car's nearest waypoint is ``segment_length`` past the one it started
+        at (<= max_steps steps).  The cone target starts 5 waypoints ahead and is carried along.
+
+        metrics (3,) = [mean |lateral error to the centreline|, fraction of steps with any
+        wheel skidding, mean speed]; crashed = |lateral error| >= crash_distance at some step
+        or the segment not finished within max_steps.
+        """
+        del key
+        gains = jnp.asarray(gains, jnp.float32)
+        cp = dyn.car_params(params)
+        ctrl0 = self._segment_start(cp, task, state)
+        start = ctrl0[0] - 5  # the car's nearest waypoint
+
+        def cond(c):
+            sim, ctrl, k, sums, hit = c
+            return (k < self.max_steps) & ~hit & (sim.idx - start < self.segment_length)
+
+        def body(c):
+            sim, ctrl, k, sums, hit = c
+            sim, ctrl, log = self._step(cp, gains, task, sim, ctrl)
+            flag = log["skid"] if self.slip_metric == "skid" else log["slip"]
+            new = (jnp.abs(log["lateral_error"]), flag.astype(jnp.float32), log["speed"])
+            hit = hit | (jnp.abs(log["lateral_error"]) >= self.crash_distance)
+            return sim, ctrl, k + 1, tuple(a + b for a, b in zip(sums, new)), hit
+
+        zero = jnp.zeros((), jnp.float32)
+        c0 = (state, ctrl0, jnp.int32(0), (zero, zero, zero), jnp.bool_(False))
+        sim, _, k, sums, hit = jax.lax.while_loop(cond, body, c0)
+        finished = sim.idx - start >= self.segment_length
+        px, py = dyn.hull_origin(cp, sim.car)
+        sim = sim._replace(idx=trk.locate_on(task, px, py, sim.idx)[0])
+        metrics = jnp.stack(sums) / jnp.maximum(k, 1).astype(jnp.float32)
+        ctx = Context(history=_history(sim), task=self.task_features(task, sim.idx))
+        return Segment(metrics=metrics, context=ctx, state=sim, crashed=hit | ~finished)
+
+
+def make_system(**options) -> RaceCar:
+    """The race car System; options are RaceCar's option fields (braking, bank_size, ...)."""
+    fields = {f.name for f in dataclasses.fields(RaceCar)}
+    unknown = set(options) - fields
+    if unknown:
+        raise ValueError(f"unknown racecar options {sorted(unknown)}")
+    return RaceCar(**options)

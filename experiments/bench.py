@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -97,16 +98,18 @@ def bench_adapt(name: str) -> dict:
     return out
 
 
-def bench_sims(quick: bool) -> dict:
+def bench_sims() -> dict:
     """Robot simulators' own benchmarks (``sims/<name>/bench.py::bench``) where present."""
+    runs = {"racecar": [{}], "quadrotor": [{}, {"backend": "analytic"}], "quadruped": [{}]}
     out = {}
-    for name in ("racecar", "quadrotor"):
+    for name, variants in runs.items():
         try:
             mod = importlib.import_module(f"sims.{name}.bench")
         except ImportError:
             continue
-        res = mod.bench(n_robots=128) if quick and "n_robots" in mod.bench.__code__.co_varnames else mod.bench()
-        out.update({f"{name}.{k}": v for k, v in res.items()})
+        for kw in variants:
+            tag = name + "".join(f".{v}" for v in kw.values())
+            out.update({f"{tag}.{k}": v for k, v in mod.bench(**kw).items()})
     return out
 
 
@@ -115,14 +118,15 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/bench.json")
     ap.add_argument("--skip-sims", action="store_true", help="only the method's hot paths")
     args = ap.parse_args(argv)
-    res = dict(machine=f"{platform.node()} {platform.machine()} cpus={jax.local_device_count()} "
-                       f"backend={jax.default_backend()}", jax=jax.__version__)
+    res = dict(machine=f"{platform.machine()} cores={os.cpu_count()} backend={jax.default_backend()}",
+               jax=jax.__version__, load_average_at_start=f"{os.getloadavg()[0]:.2f}")
     for name in ("branin", "hartmann"):
         res.update(bench_dataset(name))
         res.update(bench_phase2(name))
         res.update(bench_adapt(name))
     if not args.skip_sims:
-        res.update(bench_sims(quick=False))
+        res.update(bench_sims())
+    res["load_average_at_end"] = f"{os.getloadavg()[0]:.2f}"
     targets = {"branin.phase2_epoch_s": 2.0, "hartmann.phase2_epoch_s": 2.0, "branin.adapt_gains_10000_ms": 5.0,
                "hartmann.adapt_gains_10000_ms": 5.0, "branin.adapt_1024x2048_s": 0.5,
                "hartmann.adapt_1024x2048_s": 0.5}

@@ -27,7 +27,7 @@ from occam_jax import checkpoint, dataset
 from occam_jax.adapters import NominalAdapter, OccamAdapter
 from occam_jax.evaluate import Episode, evaluate
 from occam_jax.model import ModelConfig, fit_scalers, init_model, reset_priors
-from occam_jax.train import fit, prepare, split_tasks
+from occam_jax.train import fit, n_validation_tasks, prepare, split_tasks
 from sims import get_system
 
 
@@ -51,10 +51,10 @@ def stage_train(cfg: ExperimentConfig, root: Path, progress: bool = True, phase2
     """Train OCCAM (or, with ``phase2_loss='nll'``, the ALPaCA-loss variant) from the dataset."""
     system = system_of(cfg)
     data = dataset.load(root / "dataset", system)
-    valid = data["valid"]
-    scalers = fit_scalers(system, system.invert(jnp.asarray(data["metrics"][valid])), data["history"][valid],
-                          data["task"][valid])
     tcfg = cfg.train if phase2_loss is None else dataclasses.replace(cfg.train, phase2_loss=phase2_loss)
+    n_train = data["valid"].shape[0] - n_validation_tasks(data["valid"].shape[0], tcfg.val_fraction)
+    fit_on = {k: v[:n_train][data["valid"][:n_train]] for k, v in data.items() if k in ("metrics", "history", "task")}
+    scalers = fit_scalers(system, system.invert(jnp.asarray(fit_on["metrics"])), fit_on["history"], fit_on["task"])
     suffix = "" if tcfg.phase2_loss == "mse" else f"_{tcfg.phase2_loss}"
     model = init_model(ModelConfig.for_system(system, **cfg.model_sizes()), scalers, jax.random.PRNGKey(tcfg.seed))
     train, val = split_tasks(prepare(system, data, scalers), tcfg.val_fraction)

@@ -76,10 +76,13 @@ def prepare(system: System, data: dict, scalers) -> TrainData:
     )
 
 
+def n_validation_tasks(n_tasks: int, val_fraction: float) -> int:
+    return max(1, int(round(val_fraction * n_tasks)))
+
+
 def split_tasks(data: TrainData, val_fraction: float) -> tuple[TrainData, TrainData]:
-    """Split by task: the last ``val_fraction`` of tasks validate."""
-    n_val = max(1, int(round(val_fraction * data.n_tasks)))
-    cut = data.n_tasks - n_val
+    """Split by task: the last ``val_fraction`` of tasks validate (scalers are fitted on the rest)."""
+    cut = data.n_tasks - n_validation_tasks(data.n_tasks, val_fraction)
     return jax.tree.map(lambda x: x[:cut], data), jax.tree.map(lambda x: x[cut:], data)
 
 

@@ -1,0 +1,259 @@
+"""The quadruped System: Go1-class robot in MJX + behaviour-conditioned gait controller.
+
+One adaptation interval = ``segment_steps`` control steps at 50 Hz (default 150 = 3 s, the
+supp's dT), each of ``decimation`` physics steps of ``dt`` (default 4 x 5 ms), as one
+``lax.scan``; every function is pure, so jit/vmap over robots, gains, tasks and keys.
+
+theta = [payload kg, motor strength, friction mu, restitution]; gains = behaviour b (7,);
+task = velocity command (vx, vy, wz) (3,), constant within a task.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from occam_jax.system import Box, Context, ParamSpace, Segment, System
+
+from . import gait as C
+from . import go1 as G
+
+PARAM_NAMES = ("payload", "motor_strength", "friction", "restitution")
+# paper Table 9; restitution full-box high 0.5 as in the authors' code (the table's 5.0 is a typo)
+PARAM_SPACE = ParamSpace(
+    names=PARAM_NAMES,
+    train=Box(low=(-0.8, 0.9, 0.25, 0.1), high=(2.5, 1.0, 1.75, 0.3)),
+    full=Box(low=(-1.0, 0.8, 0.2, 0.05), high=(4.0, 1.1, 2.0, 0.5)),
+)
+NOMINAL_PARAMS = (0.0, 1.0, 1.0, 0.2)
+METRIC_NAMES = ("vx_error", "vy_error", "wz_error", "torque")
+HISTORY_NAMES = ("vel_x", "vel_y", "vel_z", "ang_vel_x", "ang_vel_y", "ang_vel_z") + tuple(
+    f"tau_{leg}_{j}" for leg in G.LEG_NAMES for j in ("hip", "thigh", "calf")
+)
+TEST_COMMANDS = ((0.2, 0.2, 0.0), (0.5, 0.0, 0.0), (0.75, 0.0, 0.3), (1.0, 0.0, 0.0), (2.0, 0.0, 0.0),
+                 (0.2, 0.0, 1.0), (0.0, 0.5, 0.0), (1.0, 0.0, 2.0))
+
+
+def fixed_test_tasks() -> jax.Array:
+    """The 8 velocity commands of the paper's quadruped test sets, (8, 3)."""
+    return jnp.asarray(TEST_COMMANDS, jnp.float32)
+
+
+class QuadrupedState(NamedTuple):
+    """Segment-to-segment state: MJX generalised coordinates (qpos (19,), qvel (18,), the solver
+    warm start (18,)), the controller state, sticky crash flag, time (s)."""
+
+    qpos: jax.Array
+    qvel: jax.Array
+    qacc_warmstart: jax.Array
+    ctrl: C.CtrlState
+    crashed: jax.Array
+    t: jax.Array
+
+
+class StepLog(NamedTuple):
+    """Per-control-step log (N, ...): row (18,) history features, metric (4,) per-step metric
+    terms, height (), crashed () bool."""
+
+    row: jax.Array
+    metric: jax.Array
+    height: jax.Array
+    crashed: jax.Array
+
+
+def _finite_tree(tree):
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+def _stand_pose(height: float, width: float):
+    """Joint angles with all feet on the ground under the hips (stance width ``width``)."""
+    side, hip = G.SIDE, G.HIP_POS
+    foot = np.stack([hip[:, 0], side * width / 2.0, np.full(4, -(height - G.FOOT_RADIUS))], axis=1)
+    q = jax.vmap(C.leg_ik)(jnp.asarray(foot - hip, jnp.float32), jnp.asarray(side, jnp.float32))
+    return np.asarray(q).reshape(12), foot[:, :2].astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class QuadrupedSystem(System):
+    """Go1-class quadruped tracking a constant velocity command with a behaviour-conditioned gait."""
+
+    name: str = "quadruped"
+    params: ParamSpace = PARAM_SPACE
+    gain_names: tuple[str, ...] = C.GAIN_NAMES
+    gains: Box = Box(low=C.GAIN_LOW, high=C.GAIN_HIGH)
+    nominal_gains: tuple[float, ...] = C.NOMINAL_GAINS
+    metric_names: tuple[str, ...] = METRIC_NAMES
+    invert_metrics: tuple[bool, ...] = (True, True, True, True)
+    cost_weights: tuple[float, ...] = (0.3, 0.3, 0.3, 0.1)
+    history_length: int = 20
+    history_names: tuple[str, ...] = HISTORY_NAMES
+    task_dim: int = 3
+    ood_joint_side: bool = False
+    # --- configuration (hashable scalars) ---
+    dt: float = 0.005  # physics step (s)
+    decimation: int = 4  # physics steps per control step (50 Hz)
+    segment_steps: int = 150  # control steps per adaptation interval (3 s)
+    initial_segment_steps: int = 150  # the initial (warm-up) segment
+    solver_iterations: int = 1
+    ls_iterations: int = 5
+    crash_height: float = 0.12  # m, trunk height below which the robot has fallen
+    crash_tilt: float = 1.0  # rad, trunk tilt (angle of its z axis from vertical) beyond which it fell
+    task_low: tuple[float, float, float] = (-1.0, -0.6, -1.5)
+    task_high: tuple[float, float, float] = (2.0, 0.6, 1.5)
+
+    def __post_init__(self):
+        if self.decimation < 1 or self.segment_steps < self.history_length:
+            raise ValueError("decimation must be >= 1 and segment_steps >= history_length")
+
+    @property
+    def ctrl_dt(self) -> float:
+        return self.dt * self.decimation
+
+    def _mj(self):
+        return (self.dt, self.solver_iterations, self.ls_iterations)
+
+    # ------------------------------------------------------------------ tasks, gains, state
+    def sample_task(self, key) -> jax.Array:
+        """A training velocity command (vx, vy, wz) ~ U(task_low, task_high)."""
+        lo, hi = jnp.asarray(self.task_low, jnp.float32), jnp.asarray(self.task_high, jnp.float32)
+        return jax.random.uniform(key, (3,), minval=lo, maxval=hi)
+
+    def sample_gains(self, key) -> jax.Array:
+        """Random behaviour: continuous dims uniform in the box, the gait triple one of the five
+        discrete gaits (pronk, trot, bound, pace, gallop), uniformly."""
+        k_u, k_g = jax.random.split(key)
+        g = self.gains.sample(k_u)
+        triple = jnp.asarray(C.GAITS)[jax.random.randint(k_g, (), 0, len(C.GAITS))]
+        return g.at[2:5].set(triple)
+
+    def init_state(self, params, task, key) -> QuadrupedState:
+        """Standing at rest, all feet on the ground, trunk at the nominal height, clock 0."""
+        del params, task, key
+        h = C.BASE_HEIGHT + self.nominal_gains[0]
+        q, feet = _stand_pose(h, self.nominal_gains[6])
+        qpos = jnp.concatenate([jnp.array([0.0, 0.0, h, 1.0, 0.0, 0.0, 0.0], jnp.float32), jnp.asarray(q)])
+        return QuadrupedState(
+            qpos=qpos,
+            qvel=jnp.zeros((18,), jnp.float32),
+            qacc_warmstart=jnp.zeros((18,), jnp.float32),
+            ctrl=C.init_ctrl_state(jnp.asarray(feet)),
+            crashed=jnp.zeros((), bool),
+            t=jnp.zeros((), jnp.float32),
+        )
+
+    def initial_context(self, params, task, state) -> Context:
+        del params, state
+        return Context(history=jnp.zeros((self.history_length, self.history_dim), jnp.float32),
+                       task=jnp.asarray(task, jnp.float32))
+
+    # ------------------------------------------------------------------ rollout
+    def rollout(self, params, gains, task, state: QuadrupedState, key, n_steps: int):
+        """Simulate ``n_steps`` control steps; returns (final QuadrupedState, StepLog).
+
+        Each log row is measured at the end of its control step.  After a crash the physical
+        state is frozen (time still runs) and the logged velocities and torques are zero (the
+        original's convention), so metrics and history stay finite.
+        """
+        del key  # deterministic
+        params = jnp.asarray(params, jnp.float32)
+        lo, hi = self.gains.arrays()
+        gains = jnp.clip(jnp.asarray(gains, jnp.float32), lo, hi)
+        cmd = jnp.asarray(task, jnp.float32)
+        model = G.robot_model(params, *self._mj())
+        strength = params[1]
+        d0 = G.mjx_data(*self._mj()).replace(qpos=state.qpos, qvel=state.qvel, qacc_warmstart=state.qacc_warmstart)
+        cos_tilt = float(np.cos(self.crash_tilt))
+
+        def physics(d, q_des):
+            def sub(carry, _):
+                d, tau_sum = carry
+                tau = C.pd_torque(q_des, d.qpos[7:], d.qvel[6:], strength)
+                d = mjx.step(model, d.replace(ctrl=tau))
+                return (d, tau_sum + tau), jnp.linalg.norm(tau)
+
+            (d, tau_sum), tau_norm = jax.lax.scan(sub, (d, jnp.zeros(12, jnp.float32)), None, length=self.decimation)
+            return d, tau_sum / self.decimation, jnp.mean(tau_norm)
+
+        def step(carry, _):
+            d, cs, crashed, t = carry
+            obs = C.Obs(height=d.qpos[2], quat=d.qpos[3:7], lin_vel=d.qvel[:3], ang_vel=d.qvel[3:6],
+                        q=d.qpos[7:], qd=d.qvel[6:])
+            q_des, cs_new = C.controller(gains, cmd, obs, cs, ctrl_dt=self.ctrl_dt)
+            d_new, tau_mean, tau_norm = physics(d, q_des)
+
+            R = C.quat_to_rot(d_new.qpos[3:7] / jnp.linalg.norm(d_new.qpos[3:7]))
+            v_body = R.T @ d_new.qvel[:3]
+            w_body = d_new.qvel[3:6]
+            yaw = jnp.arctan2(R[1, 0], R[0, 0])
+            cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+            v = d_new.qvel[:3]
+            v_head = jnp.array([cy * v[0] + sy * v[1], -sy * v[0] + cy * v[1]])
+            wz = (R @ w_body)[2]
+            bad = (
+                ~_finite_tree((d_new.qpos, d_new.qvel, tau_mean))
+                | (d_new.qpos[2] < self.crash_height)
+                | (R[2, 2] < cos_tilt)
+            )
+            crashed_new = crashed | bad
+            ok = ~crashed_new
+            row = jnp.where(ok, jnp.concatenate([v_body, w_body, tau_mean]), 0.0)
+            meas = jnp.where(ok, jnp.concatenate([v_head, wz[None]]), 0.0)
+            metric = jnp.concatenate([(meas - cmd) ** 2, jnp.where(ok, tau_norm, 0.0)[None]])
+            metric = jnp.nan_to_num(metric, nan=0.0, posinf=1e3, neginf=1e3)
+            row = jnp.nan_to_num(row, nan=0.0, posinf=0.0, neginf=0.0)
+            keep = lambda new, old: jax.tree.map(lambda a, o: jnp.where(crashed_new, o, a), new, old)  # noqa: E731
+            d_keep = d.replace(qpos=jnp.where(crashed_new, d.qpos, d_new.qpos),
+                               qvel=jnp.where(crashed_new, d.qvel, d_new.qvel),
+                               qacc_warmstart=jnp.where(crashed_new, d.qacc_warmstart, d_new.qacc_warmstart))
+            cs_keep = keep(cs_new, cs)
+            height = jnp.where(ok, d_new.qpos[2], d.qpos[2])
+            carry = (d_keep, cs_keep, crashed_new, t + self.ctrl_dt)
+            return carry, StepLog(row=row, metric=metric, height=height, crashed=crashed_new)
+
+        (d, cs, crashed, t), log = jax.lax.scan(step, (d0, state.ctrl, state.crashed, state.t), None, length=n_steps)
+        new_state = QuadrupedState(qpos=d.qpos, qvel=d.qvel, qacc_warmstart=d.qacc_warmstart, ctrl=cs,
+                                   crashed=crashed, t=t)
+        return new_state, log
+
+    def run_steps(self, params, gains, task, state, key, n_steps: int) -> Segment:
+        """Like :meth:`run_segment` for an explicit (static) number of control steps (>= H)."""
+        state, log = self.rollout(params, gains, task, state, key, n_steps)
+        return Segment(
+            metrics=jnp.mean(log.metric, axis=0),
+            context=Context(history=log.row[-self.history_length:], task=jnp.asarray(task, jnp.float32)),
+            state=state,
+            crashed=state.crashed,
+        )
+
+    def run_segment(self, params, gains, task, state, key) -> Segment:
+        """One dT (segment_steps control steps, 3 s by default) with behaviour ``gains``; raw
+        metrics [mean (vx - cx)^2, mean (vy - cy)^2, mean (wz - cz)^2, mean ||tau||_2]."""
+        return self.run_steps(params, gains, task, state, key, self.segment_steps)
+
+    def run_initial(self, params, gains, task, state, key) -> Segment:
+        """The initial segment (``initial_segment_steps``), started from rest."""
+        return self.run_steps(params, gains, task, state, key, self.initial_segment_steps)
+
+
+def make_system(segment_s: float = 3.0, initial_s: float | None = None, dt: float = 0.005, decimation: int = 4,
+                **options) -> QuadrupedSystem:
+    """Build the quadruped System.
+
+    segment_s: dT in seconds (3.0 = supp; 4.0 = the authors' ood_params_3 test set);
+    initial_s: initial segment length (default = segment_s); dt: physics step; decimation:
+    physics steps per control step (control period dt * decimation, 20 ms by default).
+    Other options: any QuadrupedSystem field (crash_height, crash_tilt, task_low, task_high,
+    solver_iterations, ls_iterations, ...).
+    """
+    ctrl_dt = dt * decimation
+    steps = int(round(segment_s / ctrl_dt))
+    init_steps = steps if initial_s is None else int(round(initial_s / ctrl_dt))
+    for k in ("task_low", "task_high"):
+        if k in options:
+            options[k] = tuple(float(x) for x in options[k])
+    return QuadrupedSystem(dt=dt, decimation=decimation, segment_steps=steps, initial_segment_steps=init_steps,
+                           **options)

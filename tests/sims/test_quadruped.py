@@ -1,0 +1,108 @@
+"""Quadruped simulator tests: walking, payload, friction, standing, batching, crash handling.
+
+One jitted, vmapped rollout (5 robots x 3 s) is shared by most tests (module fixture), so the
+slow MJX compile happens once; the per-robot check compiles ``run_segment`` once more.
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sims.quadruped import GAITS, NOMINAL_PARAMS, fixed_test_tasks, make_system, snap_gait
+
+NOM = np.asarray(NOMINAL_PARAMS, np.float32)
+FWD = np.array([0.5, 0.0, 0.0], np.float32)
+ZERO = np.zeros(3, np.float32)
+# rows: nominal walking, +3 kg payload, very low friction, zero command, 5 % motor strength
+THETAS = np.array([NOM, [3.0, 1.0, 1.0, 0.2], [0.0, 1.0, 0.05, 0.2], NOM, [0.0, 0.05, 1.0, 0.2]], np.float32)
+CMDS = np.array([FWD, FWD, FWD, ZERO, FWD], np.float32)
+
+
+@pytest.fixture(scope="module")
+def sysm():
+    return make_system()
+
+
+@pytest.fixture(scope="module")
+def batch(sysm):
+    g = jnp.asarray(sysm.nominal_gains)
+    st = sysm.init_state(NOM, FWD, jax.random.PRNGKey(0))
+    run = jax.jit(jax.vmap(lambda th, c: sysm.rollout(th, g, c, st, jax.random.PRNGKey(0), sysm.segment_steps)))
+    state, log = jax.block_until_ready(run(jnp.asarray(THETAS), jnp.asarray(CMDS)))
+    return jax.tree.map(np.asarray, state), jax.tree.map(np.asarray, log)
+
+
+def test_interface(sysm):
+    assert sysm.name == "quadruped" and sysm.n_gains == 7 and sysm.n_metrics == 4
+    assert sysm.history_length == 20 and sysm.history_dim == 18 and sysm.task_dim == 3
+    assert sysm.params.dim == 4 and sysm.params.full.high[3] == 0.5
+    assert hash(sysm) == hash(make_system())
+    assert fixed_test_tasks().shape == (8, 3)
+    keys = jax.random.split(jax.random.PRNGKey(1), 200)
+    g = np.asarray(jax.vmap(sysm.sample_gains)(keys))
+    assert sysm.gains.contains(g).all()
+    triples = {tuple(np.round(t, 3)) for t in g[:, 2:5]}
+    assert triples <= {tuple(r) for r in GAITS} and len(triples) == 5
+    tasks = np.asarray(jax.vmap(sysm.sample_task)(keys))
+    assert (tasks >= np.array(sysm.task_low) - 1e-6).all() and (tasks <= np.array(sysm.task_high) + 1e-6).all()
+    np.testing.assert_allclose(np.asarray(snap_gait(jnp.array([0.4, 0.1, 0.0]))), [0.5, 0.0, 0.0])
+
+
+def test_nominal_walks_forward(batch):
+    _, log = batch
+    assert not log.crashed[0].any()
+    vx = log.row[0, 50:, 0]  # body-frame forward velocity after the first second
+    assert 0.3 < vx.mean() < 0.7
+    assert abs(log.row[0, 50:, 1].mean()) < 0.15
+    assert log.height[0].min() > 0.2
+
+
+def test_payload_lowers_body_and_raises_torque(batch):
+    _, log = batch
+    assert not log.crashed[1].any()
+    assert log.height[1, 25:].mean() < log.height[0, 25:].mean() - 0.01
+    assert log.metric[1, :, 3].mean() > log.metric[0, :, 3].mean()
+
+
+def test_low_friction_slips(batch):
+    _, log = batch
+    assert log.metric[2, :, 0].mean() > 2.0 * log.metric[0, :, 0].mean()
+
+
+def test_zero_command_stays_put(batch):
+    state, log = batch
+    assert not log.crashed[3].any()
+    assert np.abs(log.row[3, :, :3].mean(axis=0)).max() < 0.1
+    assert np.hypot(*state.qpos[3, :2]) < 0.3
+
+
+def test_weak_motors_crash_with_finite_outputs(batch):
+    state, log = batch
+    assert log.crashed[4, -1]
+    assert np.isfinite(log.metric[4]).all() and np.isfinite(log.row[4]).all()
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(state))
+    k = int(np.argmax(log.crashed[4]))
+    np.testing.assert_array_equal(log.row[4, k:], 0.0)  # measured velocities/torques zero after the fall
+
+
+def test_vmap_equals_single_call(sysm, batch):
+    # compared over the first 20 control steps: the contact-rich gait is chaotic, so batched and
+    # unbatched float32 programs (different op order) drift apart by a few % over 3 s
+    _, log = batch
+    g = jnp.asarray(sysm.nominal_gains)
+    st = sysm.init_state(NOM, FWD, jax.random.PRNGKey(0))
+    one = jax.jit(lambda th, c, s: sysm.run_steps(th, g, c, s, jax.random.PRNGKey(0), 20))
+    seg = one(jnp.asarray(THETAS[1]), jnp.asarray(CMDS[1]), st)
+    np.testing.assert_allclose(np.asarray(seg.metrics), log.metric[1, :20].mean(axis=0), rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(seg.context.history), log.row[1, :20], rtol=1e-3, atol=1e-3)
+    np.testing.assert_array_equal(np.asarray(seg.context.task), CMDS[1])
+    assert seg.context.history.shape == (20, 18) and not bool(seg.crashed)
+
+
+@pytest.mark.slow
+def test_nominal_walks_10s(sysm):
+    g = jnp.asarray(sysm.nominal_gains)
+    st = sysm.init_state(NOM, FWD, jax.random.PRNGKey(0))
+    _, log = jax.jit(lambda s: sysm.rollout(jnp.asarray(NOM), g, jnp.asarray(FWD), s, None, 500))(st)
+    assert not bool(log.crashed[-1])
+    assert 0.3 < float(log.row[50:, 0].mean()) < 0.7

@@ -74,7 +74,7 @@ def save_model(path, model: OccamModel, extra: dict | None = None) -> Path:
     return path
 
 
-def _template(config: ModelConfig, info: dict) -> OccamModel:
+def _template(config: ModelConfig) -> OccamModel:
     G, M, D = config.gain_dim, config.n_metrics, config.history_dim
     z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
     scalers = Scalers(z(G), z(G) + 1, z(M), z(M) + 1, z(D), z(D) + 1, z(), z() + 1)
@@ -95,7 +95,7 @@ def load_model(path) -> OccamModel:
         config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
     except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"model checkpoint {path} has a corrupt model.json: {err}") from err
-    template = _template(config, info)
+    template = _template(config)
     try:
         with ocp.StandardCheckpointer() as ckptr:
             tree = ckptr.restore(path / "arrays", _to_tree(template))
@@ -103,6 +103,3 @@ def load_model(path) -> OccamModel:
         raise ValueError(f"model checkpoint {path} is corrupt or incomplete: {err}") from err
     return _from_tree(template, tree)
 
-
-def model_info(path) -> dict:
-    return json.loads((Path(path) / "model.json").read_text())

@@ -1,6 +1,5 @@
 """Meta-training reduces validation loss; checkpoints round-trip and resume exactly."""
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

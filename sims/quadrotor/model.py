@@ -13,7 +13,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 from mujoco import mjx
 
 from . import params as P

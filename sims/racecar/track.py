@@ -242,23 +242,6 @@ def take(bank: Track, i) -> Track:
 
 
 # -- queries on one track (jit/vmap friendly) -------------------------------------------------
-def waypoint(track: Track, i):
-    """(x, y) of the waypoint(s) at unbounded integer index ``i`` (wraps modulo n)."""
-    j = jnp.mod(i, track.n)
-    return track.x[j], track.y[j]
-
-
-def curvature_features(track: Track, idx, length: int = 75, ds: int = 3) -> jax.Array:
-    """(length // ds,) turn angle (rad) at waypoints idx + 0, ds, 2 ds, ... of the next ``length``.
-
-    Same layout as the original encoding: the value at the first and the last of the ``length``
-    waypoints is 0 (no heading on both sides inside the window), then ``[::ds]``.
-    """
-    offs = jnp.arange(0, length, ds)
-    k = track.turn[jnp.mod(idx + offs, track.n)]
-    return jnp.where((offs == 0) | (offs == length - 1), 0.0, k)
-
-
 def window(track: Track, start, size: int) -> jax.Array:
     """(size, 4) table rows start .. start+size-1 (modulo n): one contiguous slice."""
     if size > WRAP:

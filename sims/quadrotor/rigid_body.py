@@ -10,6 +10,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..geometry import euler_rpy, quat_mul, quat_to_rot  # noqa: F401  (shared helpers, re-exported)
 from . import params as P
 
 
@@ -20,33 +21,6 @@ class Body(NamedTuple):
     quat: jax.Array
     vel: jax.Array
     omega: jax.Array
-
-
-def quat_to_rot(q):
-    """(4,) wxyz unit quaternion -> (3, 3) rotation matrix (body -> world)."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def quat_mul(a, b):
-    """Hamilton product of two (4,) wxyz quaternions."""
-    aw, av = a[0], a[1:]
-    bw, bv = b[0], b[1:]
-    return jnp.concatenate([jnp.array([aw * bw - av @ bv]), aw * bv + bw * av + jnp.cross(av, bv)])
-
-
-def euler_rpy(R):
-    """(3, 3) -> (roll, pitch, yaw) for R = Rz(yaw) Ry(pitch) Rx(roll) (scipy 'xyz' extrinsic)."""
-    roll = jnp.arctan2(R[2, 1], R[2, 2])
-    pitch = jnp.arcsin(jnp.clip(-R[2, 0], -1.0, 1.0))
-    yaw = jnp.arctan2(R[1, 0], R[0, 0])
-    return roll, pitch, yaw
 
 
 def vee(S):

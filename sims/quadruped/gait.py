@@ -1,23 +1,28 @@
 """Behaviour-conditioned gait controller C(b, command, observation) -> joint position targets.
 
-It plays the role of the walk-these-ways policy: 50 Hz, same command semantics (velocity
-command (vx, vy, wz) plus behaviour b = [body_height, step_freq, gait phase, offset, bound,
-swing_height, stance_width]) and the same output (12 joint targets for a Kp 20 / Kd 0.5 joint PD).
-A learned policy can replace :func:`controller` one for one (same inputs, same output).
+It plays the role of the walk-these-ways policy: same command semantics (velocity command
+(vx, vy, wz) plus behaviour b = [body_height, step_freq, gait phase, offset, bound, swing_height,
+stance_width]) and the same output (12 joint targets for a Kp 20 / Kd 0.5 joint PD).  Unlike the
+50 Hz policy it is called at every 5 ms physics step by default (``QuadrupedSystem.policy_decimation``
+= 1): at 50 Hz its body feedback through the soft servo was only marginally stable.  A learned
+policy can replace :func:`controller` one for one (same inputs, same output).
 
 Structure (all in the trunk frame, legs FR, FL, RR, RL):
 
 1. Gait clock g <- (g + dt freq) mod 1; foot phases FR = g + offset, FL = g + phase + offset +
    bound, RR = g + phase, RL = g + bound (walk-these-ways); phase < 0.5 (duration) = stance.
 2. Foot targets around the nominal foothold (hip x, +-stance_width / 2, -(height - foot radius)).
-   Each leg's hip moves with u_i = v_cmd + wz_cmd x r_i.  Stance feet sweep back by u_i T_stance
-   (foot fixed on the ground while the body moves); swing feet move forward along a smooth-step
-   to the Raibert foothold u_i T_stance / 2 + k_r (v - v_cmd), lifted by swing_height sin(pi s).
-3. Body feedback through the stance feet: a virtual force/moment (height, roll, pitch PD with
-   the weight of the *nominal* robot as feed-forward, horizontal velocity P, yaw-rate P) is
-   distributed over the stance feet (regularised least squares) and turned into joint torques
-   tau = -J^T f, which enter the targets as q_des = q_ik + tau / Kp (the PD then produces them).
-4. Analytic leg inverse kinematics (hip abduction, thigh, knee-back calf) to q_ik.
+   Each leg's hip moves with u_i = v_cmd + wz_cmd x r_i.  Swing feet move along a smooth-step
+   from the lift-off point to the Raibert foothold u_i T_stance / 2 + k (v - v_cmd) (k = 0.08 s
+   forward, the capture-point sqrt(h / g) = 0.175 s lateral), lifted by swing_height sin(pi s).
+3. Body feedback through the stance feet: a desired wrench (height PD with the weight of the
+   *nominal* robot as feed-forward, scaled by 1 / (fraction of the cycle with a foot down) for
+   gaits with flight phases; roll/pitch PD; horizontal velocity PI; yaw-rate PI) is distributed
+   over all three force components of the stance feet by weighted least squares (6-D allocation,
+   so horizontal forces help with the moments a diagonal pair cannot make with vertical forces),
+   kept in a friction cone, and turned into joint torques tau = -J^T f, which enter the targets
+   as q_des = q + qd dt / 2 + tau / Kp (the PD then produces them).
+4. Analytic leg inverse kinematics (hip abduction, thigh, knee-back calf) to the swing targets.
 
 The controller knows only the nominal robot (no payload, nominal strength); payload therefore
 lowers the body and raises torque, and low friction makes the stance feet slip.
@@ -30,12 +35,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..geometry import euler_rpy, quat_to_rot  # noqa: F401  (quat_to_rot re-exported)
 from . import go1 as G
 
 GAIN_NAMES = ("body_height", "step_freq", "gait_phase", "gait_offset", "gait_bound", "swing_height", "stance_width")
 GAIN_LOW = (-0.15, 2.0, 0.0, 0.0, 0.0, 0.07, 0.15)
 GAIN_HIGH = (0.15, 4.0, 0.5, 0.5, 0.5, 0.35, 0.45)
 NOMINAL_GAINS = (0.0, 3.0, 0.5, 0.0, 0.0, 0.08, 0.275)
+# where random behaviours for dataset generation are drawn (a sub-box of the gain box): swing
+# heights above ~0.2 m and crouching below -0.10 m make the hand-built controller fall (NOTES.md)
+SAMPLE_LOW = (-0.10, 2.0, 0.0, 0.0, 0.0, 0.07, 0.15)
+SAMPLE_HIGH = (0.15, 4.0, 0.5, 0.5, 0.5, 0.20, 0.45)
 GAITS = np.array(
     [[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, 0.5], [0.25, 0.0, 0.0]], np.float32
 )  # pronk, trot, bound, pace, gallop
@@ -78,25 +88,6 @@ def foot_phases(clock, gait):
 
 
 # --------------------------------------------------------------------------- kinematics
-def quat_to_rot(q):
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def rpy(R):
-    """Roll, pitch, yaw (ZYX) of a rotation matrix."""
-    roll = jnp.arctan2(R[2, 1], R[2, 2])
-    pitch = -jnp.arcsin(jnp.clip(R[2, 0], -1.0, 1.0))
-    yaw = jnp.arctan2(R[1, 0], R[0, 0])
-    return roll, pitch, yaw
-
-
 def leg_fk(q3, side):
     """Foot centre relative to the hip joint, trunk frame; q3 = (hip, thigh, calf)."""
     q0, q1, q2 = q3[0], q3[1], q3[2]
@@ -138,11 +129,12 @@ def smoothstep(s):
 class Tuning(NamedTuple):
     """Fixed inner-loop constants (not tuned by OCCAM)."""
 
-    k_raibert: float = 0.08  # s, foothold shift per m/s of velocity error
+    k_raibert: float = 0.08  # s, foothold shift per m/s of velocity error (forward)
+    k_raibert_y: float = 0.175  # s, the same, lateral (capture point sqrt(h / g) at h = 0.3 m)
     kp_z: float = 80.0  # 1/s^2 height PD (acceleration units)
     kd_z: float = 10.0  # 1/s
-    kp_att: float = 100.0  # roll/pitch PD, Nm/rad
-    kd_att: float = 6.0  # Nm s/rad
+    kp_att: float = 200.0  # roll/pitch PD, Nm/rad
+    kd_att: float = 20.0  # Nm s/rad
     kp_v: float = 3.0  # 1/s horizontal velocity P (acceleration units)
     kp_wz: float = 1.0  # Nm s/rad yaw-rate P
     ki_v: float = 4.0  # 1/s^2 horizontal velocity I
@@ -153,6 +145,10 @@ class Tuning(NamedTuple):
     damp_comp: float = 0.0  # fraction of the servo damping cancelled in stance
     predict: float = 0.5  # stance spring centred this many control periods ahead
     level_swing: float = 0.0  # 1: swing heights follow the level ground under a tilted trunk
+    ff_flight: float = 1.0  # 1: weight feed-forward scaled up for the flight phases of the gait
+    alloc6: float = 1.0  # 1: 6-D wrench allocation over all force components (0: vertical LS + P)
+    w_fxy: float = 1.0  # its weights: horizontal force (vertical force 10, yaw moment 1)
+    w_m: float = 10.0  # roll/pitch moment
     level_swing_xy: float = 0.0  # 1: also rotate the swing xy into the tilted trunk frame
 
 
@@ -164,7 +160,7 @@ def init_ctrl_state(foot_pos=None) -> CtrlState:
 
 
 def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float = 0.02, tuning: Tuning = Tuning()):
-    """One 50 Hz control step.  behaviour (7,) raw (the gait triple is snapped to the nearest
+    """One controller step of length ``ctrl_dt`` (the system calls it every physics step, 5 ms).  behaviour (7,) raw (the gait triple is snapped to the nearest
     gait); command (3,) = (vx, vy, wz) in the heading frame.  Returns (q_des (12,), new CtrlState)."""
     tn = tuning
     b = jnp.asarray(behaviour, jnp.float32)
@@ -179,7 +175,7 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     t_stance = DURATION / freq
 
     R = quat_to_rot(obs.quat)
-    roll, pitch, yaw = rpy(R)
+    roll, pitch, yaw = euler_rpy(R)
     cy, sy = jnp.cos(yaw), jnp.sin(yaw)
     v_head = jnp.array([cy * obs.lin_vel[0] + sy * obs.lin_vel[1], -sy * obs.lin_vel[0] + cy * obs.lin_vel[1]])
     v_cmd, wz_cmd = command[:2], command[2]
@@ -200,7 +196,7 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     nom_xy = jnp.stack([hip[:, 0], side * width / 2.0], axis=1)  # (4, 2)
     u = v_cmd[None, :] + wz_cmd * jnp.stack([-nom_xy[:, 1], nom_xy[:, 0]], axis=1)  # hip velocity (4, 2)
     v_err = v_head - v_cmd
-    td_xy = nom_xy + 0.5 * u * t_stance + tn.k_raibert * v_err[None, :]
+    td_xy = nom_xy + 0.5 * u * t_stance + jnp.stack([tn.k_raibert * v_err[0], tn.k_raibert_y * v_err[1]])[None, :]
     sw = smoothstep(s_sw)[:, None]
     swing_xy = lift_xy + (td_xy - lift_xy) * sw
     ground = -(obs.height - G.FOOT_RADIUS)  # foot-centre height of the flat ground in L
@@ -218,7 +214,12 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     st = stance.astype(jnp.float32)
     n_st = jnp.maximum(jnp.sum(st), 1.0)
     vz = obs.lin_vel[2]
-    fz = m_nom * (9.81 + tn.kp_z * (h_des - obs.height) - tn.kd_z * vz)
+    # weight feed-forward: the stance feet must carry m g on average over the gait cycle, so gaits
+    # with flight phases (pronk, gallop) push m g / (fraction of the cycle with a foot down)
+    grid = jnp.arange(40, dtype=jnp.float32) / 40.0
+    covered = jnp.mean(jnp.any(jax.vmap(lambda c: foot_phases(c, gait))(grid) < DURATION, axis=1))
+    g_ff = 9.81 * (1.0 + tn.ff_flight * (1.0 / jnp.maximum(covered, 0.25) - 1.0))
+    fz = m_nom * (g_ff + tn.kp_z * (h_des - obs.height) - tn.kd_z * vz)
     fz = jnp.clip(fz, 0.0, 3.0 * m_nom * 9.81) * (jnp.sum(st) > 0)
     w_body = obs.ang_vel
     mx = -tn.kp_att * roll - tn.kd_att * w_body[0]
@@ -244,6 +245,22 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     f_h_norm = jnp.linalg.norm(f_h, axis=1, keepdims=True)
     f_h = f_h * jnp.minimum(1.0, tn.mu_assumed * f_vert[:, None] / jnp.maximum(f_h_norm, 1e-6))
     f_world = jnp.concatenate([f_h, f_vert[:, None]], axis=1)  # ground reaction per foot (4, 3)
+    # alternative: full 6-D wrench allocation (weighted least squares over all 3 force components of
+    # the stance feet), so that horizontal forces help with the roll/pitch moments a diagonal pair
+    # cannot make with vertical forces alone (MIT-Cheetah-style balance controller)
+    a_head = jnp.concatenate([a_xy, jnp.array([fz / m_nom])])
+    wrench = jnp.concatenate([m_nom * a_head, jnp.array([mx, my, mz])])  # heading-level frame
+    skew = jax.vmap(lambda r: jnp.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]]))(p_level)
+    A6 = jnp.concatenate([jnp.tile(jnp.eye(3), (1, 4)), jnp.concatenate(list(skew), axis=1)], axis=0)  # (6, 12)
+    A6 = A6 * jnp.repeat(st, 3)[None, :]
+    Qw = jnp.array([tn.w_fxy, tn.w_fxy, 10.0, tn.w_m, tn.w_m, 1.0])
+    H = A6.T @ (Qw[:, None] * A6) + 1e-3 * jnp.eye(12)
+    f6 = jnp.linalg.solve(H, A6.T @ (Qw * wrench)).reshape(4, 3) * st[:, None]
+    f6z = jnp.clip(f6[:, 2], 0.0, 2.0 * m_nom * 9.81)
+    f6h = f6[:, :2] @ Rz[:2, :2].T  # heading -> world
+    f6h = f6h * jnp.minimum(1.0, tn.mu_assumed * f6z[:, None] / jnp.maximum(jnp.linalg.norm(f6h, axis=1, keepdims=True), 1e-6))
+    f6w = jnp.concatenate([f6h, f6z[:, None]], axis=1)
+    f_world = tn.alloc6 * f6w + (1.0 - tn.alloc6) * f_world
     f_trunk = f_world @ R  # each row R^T f
     J = jax.vmap(_leg_jac)(q_meas, side)  # (4, 3, 3)
     tau = -jnp.einsum("lij,li->lj", J, f_trunk)  # (4, 3)

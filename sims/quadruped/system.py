@@ -2,7 +2,8 @@
 
 One adaptation interval = ``segment_steps`` control steps at 50 Hz (default 150 = 3 s, the
 supp's dT), each of ``decimation`` physics steps of ``dt`` (default 4 x 5 ms), as one
-``lax.scan``; every function is pure, so jit/vmap over robots, gains, tasks and keys.
+``lax.scan``; the logs and history rows are at 50 Hz, the gait controller runs every
+``policy_decimation`` physics steps (default 1, i.e. 200 Hz); every function is pure, so jit/vmap over robots, gains, tasks and keys.
 
 theta = [payload kg, motor strength, friction mu, restitution]; gains = behaviour b (7,);
 task = velocity command (vx, vy, wz) (3,), constant within a task.
@@ -95,19 +96,27 @@ class QuadrupedSystem(System):
     ood_joint_side: bool = False
     # --- configuration (hashable scalars) ---
     dt: float = 0.005  # physics step (s)
-    decimation: int = 4  # physics steps per control step (50 Hz)
+    decimation: int = 4  # physics steps per control (logging) step (50 Hz)
+    policy_decimation: int = 1  # physics steps per gait-controller call (1 = 200 Hz; 4 = the old 50 Hz)
+    tuning: C.Tuning = C.Tuning()  # the gait controller's fixed inner-loop constants
     segment_steps: int = 150  # control steps per adaptation interval (3 s)
     initial_segment_steps: int = 150  # the initial (warm-up) segment
     solver_iterations: int = 1
     ls_iterations: int = 5
     crash_height: float = 0.12  # m, trunk height below which the robot has fallen
     crash_tilt: float = 1.0  # rad, trunk tilt (angle of its z axis from vertical) beyond which it fell
+    sample_low: tuple[float, ...] = C.SAMPLE_LOW  # sub-box of the gain box random behaviours come from
+    sample_high: tuple[float, ...] = C.SAMPLE_HIGH
     task_low: tuple[float, float, float] = (-1.0, -0.6, -1.5)
     task_high: tuple[float, float, float] = (2.0, 0.6, 1.5)
 
     def __post_init__(self):
         if self.decimation < 1 or self.segment_steps < self.history_length:
             raise ValueError("decimation must be >= 1 and segment_steps >= history_length")
+        if self.policy_decimation < 1 or self.decimation % self.policy_decimation:
+            raise ValueError("policy_decimation must divide decimation")
+        if not self.gains.contains([self.sample_low, self.sample_high], atol=1e-6).all():
+            raise ValueError("the behaviour sampling box must lie inside the gain box")
 
     @property
     def ctrl_dt(self) -> float:
@@ -123,10 +132,11 @@ class QuadrupedSystem(System):
         return jax.random.uniform(key, (3,), minval=lo, maxval=hi)
 
     def sample_gains(self, key) -> jax.Array:
-        """Random behaviour: continuous dims uniform in the box, the gait triple one of the five
-        discrete gaits (pronk, trot, bound, pace, gallop), uniformly."""
+        """Random behaviour: continuous dims uniform in ``[sample_low, sample_high]`` (a sub-box of
+        the gain box, narrowed where the hand-built controller cannot walk), the gait triple one
+        of the five discrete gaits (pronk, trot, bound, pace, gallop), uniformly."""
         k_u, k_g = jax.random.split(key)
-        g = self.gains.sample(k_u)
+        g = Box(low=self.sample_low, high=self.sample_high).sample(k_u)
         triple = jnp.asarray(C.GAITS)[jax.random.randint(k_g, (), 0, len(C.GAITS))]
         return g.at[2:5].set(triple)
 
@@ -151,12 +161,13 @@ class QuadrupedSystem(System):
                        task=jnp.asarray(task, jnp.float32))
 
     # ------------------------------------------------------------------ rollout
-    def rollout(self, params, gains, task, state: QuadrupedState, key, n_steps: int):
+    def rollout(self, params, gains, task, state: QuadrupedState, key, n_steps: int, tuning=None):
         """Simulate ``n_steps`` control steps; returns (final QuadrupedState, StepLog).
 
         Each log row is measured at the end of its control step.  After a crash the physical
         state is frozen (time still runs) and the logged velocities and torques are zero (the
-        original's convention), so metrics and history stay finite.
+        original's convention), so metrics and history stay finite.  ``tuning`` overrides the
+        controller's inner-loop constants ``self.tuning`` (it may be traced, e.g. for sweeps).
         """
         del key  # deterministic
         params = jnp.asarray(params, jnp.float32)
@@ -168,22 +179,33 @@ class QuadrupedSystem(System):
         d0 = G.mjx_data(*self._mj()).replace(qpos=state.qpos, qvel=state.qvel, qacc_warmstart=state.qacc_warmstart)
         cos_tilt = float(np.cos(self.crash_tilt))
 
-        def physics(d, q_des):
+        pol = self.policy_decimation
+        tuning = self.tuning if tuning is None else tuning
+
+        def physics(d, cs):
+            # the controller runs every `pol` physics steps (every step by default: its stance and
+            # attitude feedback sees the state at 200 Hz); the PD servo runs every physics step
             def sub(carry, _):
-                d, tau_sum = carry
+                d, tau_sum, q_des = carry
                 tau = C.pd_torque(q_des, d.qpos[7:], d.qvel[6:], strength)
                 d = mjx.step(model, d.replace(ctrl=tau))
-                return (d, tau_sum + tau), jnp.linalg.norm(tau)
+                return (d, tau_sum + tau, q_des), jnp.linalg.norm(tau)
 
-            (d, tau_sum), tau_norm = jax.lax.scan(sub, (d, jnp.zeros(12, jnp.float32)), None, length=self.decimation)
-            return d, tau_sum / self.decimation, jnp.mean(tau_norm)
+            def policy(carry, _):
+                d, cs, tau_sum = carry
+                obs = C.Obs(height=d.qpos[2], quat=d.qpos[3:7], lin_vel=d.qvel[:3], ang_vel=d.qvel[3:6],
+                            q=d.qpos[7:], qd=d.qvel[6:])
+                q_des, cs = C.controller(gains, cmd, obs, cs, ctrl_dt=self.dt * pol, tuning=tuning)
+                (d, tau_sum, _), tau_norm = jax.lax.scan(sub, (d, tau_sum, q_des), None, length=pol)
+                return (d, cs, tau_sum), tau_norm
+
+            (d, cs, tau_sum), tau_norm = jax.lax.scan(policy, (d, cs, jnp.zeros(12, jnp.float32)), None,
+                                                      length=self.decimation // pol)
+            return d, cs, tau_sum / self.decimation, jnp.mean(tau_norm)
 
         def step(carry, _):
             d, cs, crashed, t = carry
-            obs = C.Obs(height=d.qpos[2], quat=d.qpos[3:7], lin_vel=d.qvel[:3], ang_vel=d.qvel[3:6],
-                        q=d.qpos[7:], qd=d.qvel[6:])
-            q_des, cs_new = C.controller(gains, cmd, obs, cs, ctrl_dt=self.ctrl_dt)
-            d_new, tau_mean, tau_norm = physics(d, q_des)
+            d_new, cs_new, tau_mean, tau_norm = physics(d, cs)
 
             R = C.quat_to_rot(d_new.qpos[3:7] / jnp.linalg.norm(d_new.qpos[3:7]))
             v_body = R.T @ d_new.qvel[:3]
@@ -252,7 +274,7 @@ def make_system(segment_s: float = 3.0, initial_s: float | None = None, dt: floa
     ctrl_dt = dt * decimation
     steps = int(round(segment_s / ctrl_dt))
     init_steps = steps if initial_s is None else int(round(initial_s / ctrl_dt))
-    for k in ("task_low", "task_high"):
+    for k in ("task_low", "task_high", "sample_low", "sample_high"):
         if k in options:
             options[k] = tuple(float(x) for x in options[k])
     return QuadrupedSystem(dt=dt, decimation=decimation, segment_steps=steps, initial_segment_steps=init_steps,

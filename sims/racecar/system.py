@@ -168,7 +168,8 @@ class RaceCar(System):
 
         metrics (3,) = [mean |lateral error to the centreline|, fraction of steps with any
         wheel skidding, mean speed]; crashed = |lateral error| >= crash_distance at some step
-        or the segment not finished within max_steps.
+        or the segment not finished within max_steps.  A crashed segment's metrics mix what was
+        driven with the worst case for the uncovered fraction of the segment.
         """
         del key
         gains = jnp.asarray(gains, jnp.float32)
@@ -194,7 +195,13 @@ class RaceCar(System):
         finished = sim.idx - start >= self.segment_length
         px, py = dyn.hull_origin(cp, sim.car)
         sim = sim._replace(idx=trk.locate_on(task, px, py, sim.idx)[0])
-        metrics = jnp.stack(sums) / jnp.maximum(k, 1).astype(jnp.float32)
+        driven = jnp.stack(sums) / jnp.maximum(k, 1).astype(jnp.float32)
+        # A crash or a time-out stops the car short of the segment's end.  The waypoints it did
+        # not cover are charged the worst case (lateral error = crash distance, always slipping,
+        # speed 0), so a crash never looks like a good short segment to the model.
+        progress = jnp.clip((sim.idx - start) / self.segment_length, 0.0, 1.0).astype(jnp.float32)
+        worst = jnp.asarray([self.crash_distance, 1.0, 0.0], jnp.float32)
+        metrics = jnp.where(hit | ~finished, progress * driven + (1.0 - progress) * worst, driven)
         ctx = Context(history=_history(sim), task=self.task_features(task, sim.idx))
         return Segment(metrics=metrics, context=ctx, state=sim, crashed=hit | ~finished)
 

@@ -1,6 +1,6 @@
 """Quadruped simulator tests: walking, payload, friction, standing, batching, crash handling.
 
-One jitted, vmapped rollout (5 robots x 3 s) is shared by most tests (module fixture), so the
+One jitted, vmapped rollout (9 robots x 3 s) is shared by most tests (module fixture), so the
 slow MJX compile happens once; the per-robot check compiles ``run_segment`` once more.
 """
 import jax
@@ -13,9 +13,12 @@ from sims.quadruped import GAITS, NOMINAL_PARAMS, fixed_test_tasks, make_system,
 NOM = np.asarray(NOMINAL_PARAMS, np.float32)
 FWD = np.array([0.5, 0.0, 0.0], np.float32)
 ZERO = np.zeros(3, np.float32)
-# rows: nominal walking, +3 kg payload, very low friction, zero command, 5 % motor strength
-THETAS = np.array([NOM, [3.0, 1.0, 1.0, 0.2], [0.0, 1.0, 0.05, 0.2], NOM, [0.0, 0.05, 1.0, 0.2]], np.float32)
-CMDS = np.array([FWD, FWD, FWD, ZERO, FWD], np.float32)
+# rows: nominal walking, +3 kg payload, very low friction, zero command, 5 % motor strength, then
+# nominal robots on four of the paper's test commands
+TRACK = np.array([[1.0, 0.0, 0.0], [0.2, 0.2, 0.0], [0.0, 0.5, 0.0], [0.75, 0.0, 0.3]], np.float32)
+THETAS = np.array([NOM, [3.0, 1.0, 1.0, 0.2], [0.0, 1.0, 0.05, 0.2], NOM, [0.0, 0.05, 1.0, 0.2]] + [NOM] * len(TRACK),
+                  np.float32)
+CMDS = np.concatenate([np.array([FWD, FWD, FWD, ZERO, FWD], np.float32), TRACK])
 
 
 @pytest.fixture(scope="module")
@@ -41,6 +44,7 @@ def test_interface(sysm):
     keys = jax.random.split(jax.random.PRNGKey(1), 200)
     g = np.asarray(jax.vmap(sysm.sample_gains)(keys))
     assert sysm.gains.contains(g).all()
+    assert (g >= np.array(sysm.sample_low) - 1e-6).all() and (g[:, [0, 1, 5, 6]] <= np.array(sysm.sample_high)[[0, 1, 5, 6]] + 1e-6).all()
     triples = {tuple(np.round(t, 3)) for t in g[:, 2:5]}
     assert triples <= {tuple(r) for r in GAITS} and len(triples) == 5
     tasks = np.asarray(jax.vmap(sysm.sample_task)(keys))
@@ -55,6 +59,15 @@ def test_nominal_walks_forward(batch):
     assert 0.3 < vx.mean() < 0.7
     assert abs(log.row[0, 50:, 1].mean()) < 0.15
     assert log.height[0].min() > 0.2
+
+
+@pytest.mark.parametrize("i", range(len(TRACK)))
+def test_test_commands_tracked(batch, i):
+    _, log = batch
+    k = 5 + i
+    assert not log.crashed[k].any()
+    v = log.row[k, 50:]  # after the first second: body-frame vx, vy and yaw rate
+    np.testing.assert_allclose([v[:, 0].mean(), v[:, 1].mean(), v[:, 5].mean()], TRACK[i], atol=0.25)
 
 
 def test_payload_lowers_body_and_raises_torque(batch):
@@ -99,10 +112,11 @@ def test_vmap_equals_single_call(sysm, batch):
     assert seg.context.history.shape == (20, 18) and not bool(seg.crashed)
 
 
-@pytest.mark.slow
 def test_nominal_walks_10s(sysm):
     g = jnp.asarray(sysm.nominal_gains)
     st = sysm.init_state(NOM, FWD, jax.random.PRNGKey(0))
     _, log = jax.jit(lambda s: sysm.rollout(jnp.asarray(NOM), g, jnp.asarray(FWD), s, None, 500))(st)
     assert not bool(log.crashed[-1])
     assert 0.3 < float(log.row[50:, 0].mean()) < 0.7
+    assert float(np.sqrt(np.mean(np.asarray(log.row[50:, 3]) ** 2))) < 1.0  # no growing roll rocking (rad/s)
+    assert float(log.height.min()) > 0.2

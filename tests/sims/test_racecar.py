@@ -229,6 +229,16 @@ def test_crash_is_flagged_with_finite_metrics(system, bank):
     assert bool(s.crashed)
     assert np.all(np.isfinite(np.asarray(s.metrics)))
     assert np.all(np.isfinite(np.asarray(s.context.history))) and np.all(np.isfinite(np.asarray(s.context.task)))
+    # the uncovered part of the segment is charged the worst case: a crash scores below the
+    # nominal controller on every metric's "good" direction (more error, more slip, less speed)
+    nominal = jnp.asarray(system.nominal_gains)
+    ok = jax.jit(lambda: system.run_segment(theta, nominal, task, system.init_state(theta, task)))()
+    assert not bool(ok.crashed)
+    progress = (int(s.state.idx) - 0) / system.segment_length
+    assert progress < 1.0
+    reward = lambda m: float(np.asarray(system.cost_weights) @ np.asarray(system.invert(m)))  # noqa: E731
+    assert reward(s.metrics) < reward(ok.metrics)
+    assert float(s.metrics[0]) >= (1 - progress) * system.crash_distance - 1e-4
 
 
 def test_history_is_the_real_last_steps(system, bank):

@@ -17,13 +17,15 @@ import numpy as np
 
 from experiments import report
 from experiments.configs import get_config
-from experiments.run import system_of, test_set
+from experiments.run import is_robot, system_of, test_set
 from occam_jax import checkpoint
 from occam_jax.adapters import OccamAdapter
 from occam_jax.evaluate import evaluate
 
 BETA0 = (0.0, 0.5, 1.0, 2.0)
 BETA_END = (0.0, -0.5, -1.0)
+# Robots: a crash ends the run, so the grid leans risk-averse (beta < 0 penalises uncertainty).
+ROBOT_SCHEDULES = ((0.1, -0.3), (0.0, -1.0), (-0.5, -0.5), (-1.0, -1.0), (-2.0, -2.0), (-1.0, -3.0))
 
 
 def main(argv=None) -> int:
@@ -31,29 +33,40 @@ def main(argv=None) -> int:
     ap.add_argument("--system", default="branin")
     ap.add_argument("--results", default="results")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--schedules", default=None, help="'b0:b1,b0:b1,...' instead of the default grid")
     args = ap.parse_args(argv)
     cfg = get_config(args.system)
     root = Path(args.results) / args.system
     system = system_of(cfg)
     model = checkpoint.load_model(root / "model")
-    val_params = np.asarray(system.params.sample_train(jax.random.PRNGKey(999), (cfg.n_test,)))
-    val_tasks = jax.vmap(system.sample_task)(jax.random.split(jax.random.PRNGKey(998), cfg.n_test))
+    n_val = 64 if is_robot(system) else cfg.n_test  # robots: one task per vector, so more vectors
+    val_params = np.asarray(system.params.sample_train(jax.random.PRNGKey(999), (n_val,)))
+    val_tasks = jax.vmap(system.sample_task)(jax.random.split(jax.random.PRNGKey(998), n_val))
     test_params, test_tasks = test_set(cfg, system)
     seeds = list(range(100, 100 + args.seeds))
+    robot = is_robot(system)
     scale = report.BENCH_SCALE.get(system.name, 1.0)
+    schedules = ROBOT_SCHEDULES if robot else [(b0, b1) for b0 in BETA0 for b1 in BETA_END]
+    if args.schedules:
+        schedules = [tuple(float(v) for v in pair.split(":")) for pair in args.schedules.split(",")]
     rows = []
-    for b0 in BETA0:
-        for b1 in BETA_END:
-            step = (b1 - b0) / max(cfg.n_trials - 1, 1)
-            adapter = OccamAdapter(model, dataclasses.replace(cfg.search, beta0=b0, beta_step=step))
-            row = dict(beta0=b0, beta_last=b1)
-            for name, (p, t) in dict(validation=(val_params, val_tasks), test=(test_params, test_tasks)).items():
-                ep = evaluate(system, adapter, model.scalers, p, t, seeds, cfg.n_trials, progress=False)
+    for b0, b1 in schedules:
+        step = (b1 - b0) / max(cfg.n_trials - 1, 1)
+        adapter = OccamAdapter(model, dataclasses.replace(cfg.search, beta0=b0, beta_step=step))
+        row = dict(beta0=b0, beta_last=b1)
+        for name, (p, t) in dict(validation=(val_params, val_tasks), test=(test_params, test_tasks)).items():
+            ep = evaluate(system, adapter, model.scalers, p, t, seeds, cfg.n_trials, progress=False)
+            if robot:  # higher is better: final reward with crashes counted as 0, and crash %
+                r = report.trial_rewards(ep)[ep.launched][:, -cfg.last_k:].mean(-1)
+                crash = 100 * ep.crashed[ep.launched].any(-1).mean()
+                row[f"{name} final reward"] = f"{r.mean():.3f} ± {r.std():.3f} ({crash:.0f}% crash)"
+                row[f"_{name}"] = -float(r.mean())
+            else:  # lower is better: raw value over the last trials
                 final = ep.metrics[..., -cfg.last_k:, 0].mean(-1) * scale
                 row[f"{name} last-{cfg.last_k}"] = f"{final.mean():.3g} ± {final.std():.3g}"
                 row[f"_{name}"] = float(final.mean())
-            rows.append(row)
-            print(row)
+        rows.append(row)
+        print(row)
     best = min(rows, key=lambda r: r["_validation"])
     for r in rows:
         r["chosen"] = "<-" if r is best else ""

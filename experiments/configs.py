@@ -125,6 +125,25 @@ CONFIGS = {
         extras=("mass_drop",),
         smoke_system_options=(("task_max_freq", 0.35), ("backend", "analytic")),
     ),
+    "quadruped": ExperimentConfig(
+        system="quadruped",
+        # MJX runs ~23k Go1 physics steps/s here: 1500 x 64 points (6 s each) is about 1.5 h, so the
+        # default is 200 tasks (~12.8k points); the paper's size is `n_tasks=1500` (one edit away).
+        n_tasks=200,
+        chunk_tasks=10,
+        hidden=(64, 64, 64),
+        n_bases=15,
+        encoder_hidden=(64, 64),
+        latent_dim=15,
+        train=TrainConfig(phase1_epochs=50, phase2_epochs=15, phase1_lr=1e-3, phase2_lr=1e-3, tasks_per_step=8),
+        n_test=15,  # x the 8 test commands
+        seeds=(0, 1, 2),
+        n_trials=20,
+        search=SearchConfig(**_SEARCH, **_linear_beta(-1.0, -3.0)),  # the race car's validated choice
+        x_per_trial=3.0,
+        x_label="time (s)",
+        embed_param=0,  # payload
+    ),
 }
 
 # A tiny version of each config for the tests and the quick demo.

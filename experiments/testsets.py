@@ -55,9 +55,10 @@ def build(cfg, system):
         from sims.racecar import TEST_TRACK_SEEDS
 
         return cross(ood_params(system, cfg.n_test, k_p), system.tasks(list(TEST_TRACK_SEEDS)))
-    if hasattr(system, "test_tasks"):  # robots that ship their own fixed test tasks
-        params = ood_params(system, cfg.n_test, k_p)
-        return cross(params, system.test_tasks())
+    if system.name == "quadruped":
+        from sims.quadruped import fixed_test_tasks
+
+        return cross(ood_params(system, cfg.n_test, k_p), fixed_test_tasks())
     params = ood_params(system, cfg.n_test, k_p)
     tasks = jax.vmap(system.sample_task)(jax.random.split(k_t, cfg.n_test))
     return params, tasks

@@ -74,8 +74,9 @@ def _stand_pose(height: float, width: float):
     """Joint angles with all feet on the ground under the hips (stance width ``width``)."""
     side, hip = G.SIDE, G.HIP_POS
     foot = np.stack([hip[:, 0], side * width / 2.0, np.full(4, -(height - G.FOOT_RADIUS))], axis=1)
-    q = jax.vmap(C.leg_ik)(jnp.asarray(foot - hip, jnp.float32), jnp.asarray(side, jnp.float32))
-    return np.asarray(q).reshape(12), foot[:, :2].astype(np.float32)
+    with jax.ensure_compile_time_eval():  # constants: evaluate eagerly even inside a jit trace
+        q = jax.vmap(C.leg_ik)(jnp.asarray(foot - hip, jnp.float32), jnp.asarray(side, jnp.float32))
+        return np.asarray(q).reshape(12), foot[:, :2].astype(np.float32)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,34 +7,17 @@ gains in the box, random training ellipses), jits it, makes 2 warm-up calls and 
 from __future__ import annotations
 
 import sys
-import time
 
-import jax
 import jax.numpy as jnp
 
 
 def bench(n_robots: int = 1024, backend: str = "mjx", controller: str = "se3", dt: float = 0.01,
           repeats: int = 1, n_points: int = 1500 * 64, seconds_per_point: float = 6.0, seed: int = 0) -> dict:
     from . import make_system
+    from sims.bench_util import time_segment
 
     sysm = make_system(controller=controller, backend=backend, dt=dt)
-    k = jax.random.split(jax.random.PRNGKey(seed), 4)
-    theta = sysm.params.sample_train(k[0], (n_robots,))
-    lo, hi = sysm.gains.arrays()
-    gains = jax.random.uniform(k[1], (n_robots, sysm.n_gains), minval=lo, maxval=hi)
-    tasks = jax.vmap(sysm.sample_task)(jax.random.split(k[2], n_robots))
-    keys = jax.random.split(k[3], n_robots)
-    states = jax.vmap(sysm.init_state)(theta, tasks, keys)
-    run = jax.jit(jax.vmap(sysm.run_segment))
-
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(run(theta, gains, tasks, states, keys))
-    first = time.perf_counter() - t0
-    out = jax.block_until_ready(run(theta, gains, tasks, states, keys))  # second warm-up
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        out = jax.block_until_ready(run(theta, gains, tasks, states, keys))
-    wall = (time.perf_counter() - t0) / repeats
+    first, wall, out = time_segment(sysm, n_robots, seed, repeats)
     sim_s = n_robots * sysm.segment_steps * sysm.ctrl_dt
     rate = sim_s / wall
     return {

@@ -8,32 +8,16 @@ segment (2 x segment_s simulated each).
 from __future__ import annotations
 
 import sys
-import time
 
-import jax
 import jax.numpy as jnp
 
 
 def bench(n_robots: int = 64, repeats: int = 1, n_points: int = 1500 * 64, seed: int = 0, **options) -> dict:
     from . import make_system
+    from sims.bench_util import time_segment
 
     sysm = make_system(**options)
-    k = jax.random.split(jax.random.PRNGKey(seed), 4)
-    theta = sysm.params.sample_train(k[0], (n_robots,))
-    gains = jax.vmap(sysm.sample_gains)(jax.random.split(k[1], n_robots))
-    tasks = jax.vmap(sysm.sample_task)(jax.random.split(k[2], n_robots))
-    keys = jax.random.split(k[3], n_robots)
-    states = jax.vmap(sysm.init_state)(theta, tasks, keys)
-    run = jax.jit(jax.vmap(sysm.run_segment))
-
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(run(theta, gains, tasks, states, keys))
-    first = time.perf_counter() - t0
-    out = jax.block_until_ready(run(theta, gains, tasks, states, keys))  # second warm-up
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        out = jax.block_until_ready(run(theta, gains, tasks, states, keys))
-    wall = (time.perf_counter() - t0) / repeats
+    first, wall, out = time_segment(sysm, n_robots, seed, repeats)
     seg_s = sysm.segment_steps * sysm.ctrl_dt
     rate = n_robots * seg_s / wall
     point_s = (sysm.initial_segment_steps + sysm.segment_steps) * sysm.ctrl_dt

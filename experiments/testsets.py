@@ -8,7 +8,6 @@ independently, crossed with a few fixed tasks.
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 # A Hummingbird-class vehicle (the original's last quadrotor test row): far outside even the
@@ -63,7 +62,3 @@ def build(cfg, system):
     tasks = jax.vmap(system.sample_task)(jax.random.split(k_t, cfg.n_test))
     return params, tasks
 
-
-def tasks_like(tasks, n: int):
-    """The first ``n`` tasks of a task pytree."""
-    return jax.tree.map(lambda x: jnp.asarray(x)[:n], tasks)

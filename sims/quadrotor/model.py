@@ -16,7 +16,8 @@ import mujoco
 from mujoco import mjx
 
 from . import params as P
-from .rigid_body import Body, quat_to_rot
+from ..geometry import quat_to_rot
+from .rigid_body import Body
 
 _BODY = 1  # body id of the quadrotor (0 is the world)
 

@@ -10,7 +10,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..geometry import euler_rpy, quat_mul, quat_to_rot  # noqa: F401  (shared helpers, re-exported)
+from ..geometry import quat_mul, quat_to_rot
 from . import params as P
 
 

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 
 from occam_jax.system import Box, Context, ParamSpace, Segment, System
 
+from ..geometry import euler_rpy, quat_to_rot
 from . import controller as C
 from . import params as P
 from . import rigid_body as RB
@@ -183,7 +184,7 @@ class QuadrotorSystem(System):
         def step(s: QuadState, k):
             b = s.body
             ref = T.reference(task, s.t)
-            R = RB.quat_to_rot(b.quat)
+            R = quat_to_rot(b.quat)
             l1 = C.l1_adapt(s.l1, b.vel, ts, self.l1_a, self.l1_alpha, self.l1_max_force) if use_l1 else s.l1
             cmd = C.se3_control(gains, ref, b.pos, b.vel, R, b.omega, l1.d_hat if use_l1 else None)
             w_cmd = jnp.clip(cmd.rotor_speeds, P.ROTOR_SPEED_MIN, P.ROTOR_SPEED_MAX)
@@ -199,7 +200,7 @@ class QuadrotorSystem(System):
 
             # log (pre-step state and its command)
             err = b.pos - ref.pos
-            roll, pitch, yaw = RB.euler_rpy(R)
+            roll, pitch, yaw = euler_rpy(R)
             yaw_err = jnp.abs(jnp.arctan2(jnp.sin(yaw - ref.yaw), jnp.cos(yaw - ref.yaw)))
             metric = jnp.stack([jnp.linalg.norm(err), yaw_err, jnp.hypot(roll, pitch), jnp.abs(cmd.thrust)])
             row = jnp.concatenate([err, b.vel, jnp.stack([yaw, b.omega[2], cmd.thrust])])

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from occam_jax import checkpoint
-from occam_jax.train import TrainConfig, fit, task_phi, validation_losses
+from occam_jax.model import reset_priors
+from occam_jax.train import TrainConfig, batch_loss, fit, task_phi, trainable, validation_losses
 
 
 def test_training_reduces_validation_loss(tiny_branin):
@@ -68,8 +69,14 @@ def test_interrupted_training_resumes_to_the_same_model(tiny_branin, tmp_path, s
 def test_nll_loss_option_trains(tiny_branin, tmp_path):
     t = tiny_branin
     cfg = TrainConfig(phase1_epochs=2, phase2_epochs=2, phase2_loss="nll", checkpoint_every=2)
-    model, _, log = fit(t["model0"], t["train"], t["val"], cfg, progress=False)
-    assert np.isfinite(log[-1]["train_loss"]) and log[-1]["train_loss"] < log[-2]["train_loss"] + 10
+    model, phase1, log = fit(t["model0"], t["train"], t["val"], cfg, progress=False)
+    # phase 2 lowers the predictive NLL of held-out tasks below its starting point (the reset priors)
+    nll = batch_loss(2, "nll")
+    key = jax.random.PRNGKey(0)
+    start = reset_priors(phase1)
+    before = float(nll(trainable(start, 2), start, t["val"], key))
+    after = float(nll(trainable(model, 2), model, t["val"], key))
+    assert np.isfinite(after) and after < before
     assert np.all(np.isfinite(np.asarray(model.Q())))
     with pytest.raises(ValueError, match="phase2_loss"):
         TrainConfig(phase2_loss="huber")

@@ -1,10 +1,12 @@
-"""Sensitivity of OCCAM to the uncertainty-weight schedule beta_t = beta0 + t * beta_step.
+"""Sensitivity of OCCAM to the uncertainty-weight schedule beta_t = beta0 + t * beta_step and,
+on the robots, to the survival weight (the reward a crash is taken to cost, ``SearchConfig``).
 
 The paper does not give its schedule, so we choose it here on *in-distribution validation*
 parameters (drawn from the training box with their own seed, never the test set) and report
 the test-set numbers beside them for transparency.  Writes results/<system>/sensitivity.{md,csv}.
 
     python -m experiments.sensitivity --system branin
+    python -m experiments.sensitivity --system racecar --schedules=-1:-3:0,-1:-3:5   # b0:b_last[:w_s]
 """
 from __future__ import annotations
 
@@ -33,7 +35,8 @@ def main(argv=None) -> int:
     ap.add_argument("--system", default="branin")
     ap.add_argument("--results", default="results")
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--schedules", default=None, help="'b0:b1,b0:b1,...' instead of the default grid")
+    ap.add_argument("--schedules", default=None,
+                    help="'b0:b1[:w_s],...' instead of the default grid (w_s: survival weight, default the config's)")
     args = ap.parse_args(argv)
     cfg = get_config(args.system)
     root = Path(args.results) / args.system
@@ -48,12 +51,13 @@ def main(argv=None) -> int:
     scale = report.BENCH_SCALE.get(system.name, 1.0)
     schedules = ROBOT_SCHEDULES if robot else [(b0, b1) for b0 in BETA0 for b1 in BETA_END]
     if args.schedules:
-        schedules = [tuple(float(v) for v in pair.split(":")) for pair in args.schedules.split(",")]
+        schedules = [tuple(float(v) for v in item.split(":")) for item in args.schedules.split(",")]
     rows = []
-    for b0, b1 in schedules:
+    for b0, b1, *rest in schedules:
+        w_s = rest[0] if rest else cfg.search.survival_weight
         step = (b1 - b0) / max(cfg.n_trials - 1, 1)
-        adapter = OccamAdapter(model, dataclasses.replace(cfg.search, beta0=b0, beta_step=step))
-        row = dict(beta0=b0, beta_last=b1)
+        adapter = OccamAdapter(model, dataclasses.replace(cfg.search, beta0=b0, beta_step=step, survival_weight=w_s))
+        row = dict(beta0=b0, beta_last=b1, survival_weight=w_s)
         for name, (p, t) in dict(validation=(val_params, val_tasks), test=(test_params, test_tasks)).items():
             ep = evaluate(system, adapter, model.scalers, p, t, seeds, cfg.n_trials, progress=False)
             if robot:  # higher is better: final reward with crashes counted as 0, and crash %
@@ -72,8 +76,8 @@ def main(argv=None) -> int:
         r["chosen"] = "<-" if r is best else ""
         r.pop("_validation"), r.pop("_test")
     md = report.write_table(rows, root / "sensitivity",
-                            f"{system.name}: beta schedule (linear beta0 -> beta_last over {cfg.n_trials} trials), "
-                            f"chosen on validation")
+                            f"{system.name}: beta schedule (linear beta0 -> beta_last over {cfg.n_trials} trials) "
+                            f"and survival weight, chosen on validation")
     print(md)
     return 0
 

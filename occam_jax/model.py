@@ -38,6 +38,7 @@ class ModelConfig:
     latent_dim: int = 0
     cost_weights: tuple[float, ...] = ()
     invert_metrics: tuple[bool, ...] = ()
+    survival_metric: int | None = None  # index of the system's 0/1 "survived" metric, if any
 
     def __post_init__(self):
         if self.activation not in _ACTIVATIONS:
@@ -59,6 +60,7 @@ class ModelConfig:
             task_dim=system.task_dim,
             cost_weights=tuple(system.cost_weights),
             invert_metrics=tuple(system.invert_metrics),
+            survival_metric=system.survival_metric,
             **sizes,
         )
 

@@ -1,7 +1,11 @@
 """Uncertainty-aware gain search over the normalised gain box [0, 1]^G.
 
-score(g) = r . mu(g) + beta * sqrt(r^T S(g) r),  with  mu = Phi(g)^T w,  S = Phi(g)^T Sigma Phi(g)
-(r = the system's cost weights; beta > 0 explores, beta < 0 is risk-averse).  Candidates are
+score(g) = c . mu(g) + beta * sqrt(c^T S(g) c),  with  mu = Phi(g)^T w,  S = Phi(g)^T Sigma Phi(g)
+and c = r + survival_weight * std_s * e_s  (r = the system's cost weights; beta > 0 explores,
+beta < 0 is risk-averse).  The second term values the predicted probability of finishing the
+interval without a crash (the system's ``survival_metric`` s, a 0/1 metric with standard
+deviation std_s in the training data) at ``survival_weight`` reward units: a crash ends a run,
+so it costs every later interval's reward, which the one-interval reward r . y cannot see.  Candidates are
 ``n_samples`` uniform draws plus the previous optima and jittered copies of them (a fixed-size
 ring buffer keeps shapes static).  Optionally the best ``refine_top_k`` candidates are refined by
 projected gradient ascent on the same score through the differentiable model.
@@ -29,6 +33,7 @@ class SearchConfig:
     refine_top_k: int = 0  # 0 = random search only
     refine_steps: int = 10
     refine_step_size: float = 0.05
+    survival_weight: float = 0.0  # reward units per unit of survival probability (robots)
 
     @property
     def n_candidates(self) -> int:
@@ -42,19 +47,39 @@ class SearchInfo(NamedTuple):
     beta: jax.Array  # () uncertainty weight used
 
 
-def reward_moments(model: OccamModel, belief: Belief, task, latent, gains_unit):
-    """Predicted reward mean and std for candidate gains (N, G) -> ((N,), (N,))."""
-    phi = model.phi_unit(gains_unit, task, latent)  # (N, B, M)
-    c = jnp.asarray(model.config.cost_weights, phi.dtype)
-    v = phi @ c  # (N, B)
+def objective_weights(model: OccamModel, survival_weight: float):
+    """(M,) weights c of the search objective c . y_scaled (see the module docstring)."""
+    c = jnp.asarray(model.config.cost_weights, jnp.float32)
+    if survival_weight == 0.0:
+        return c
+    k = model.config.survival_metric
+    if k is None:
+        raise ValueError("survival_weight > 0 needs a model of a system with a survival_metric")
+    return c.at[k].add(survival_weight * model.scalers.metric_std[k])
+
+
+def _moments(phi, belief: Belief, c):
+    """Mean and std of c . y for Phi (N, B, M): ((N,), (N,))."""
+    v = phi @ c.astype(phi.dtype)  # (N, B)
     mean = v @ belief.mean
     var = jnp.einsum("nb,bc,nc->n", v, belief.cov, v)
     return mean, jnp.sqrt(jnp.maximum(var, 0.0) + 1e-12)
 
 
-def _score(model, belief, task, latent, beta, gains_unit):
-    mean, std = reward_moments(model, belief, task, latent, gains_unit)
-    return mean + beta * std, mean, std
+def reward_moments(model: OccamModel, belief: Belief, task, latent, gains_unit):
+    """Predicted reward r . y mean and std for candidate gains (N, G) -> ((N,), (N,))."""
+    phi = model.phi_unit(gains_unit, task, latent)  # (N, B, M)
+    return _moments(phi, belief, jnp.asarray(model.config.cost_weights))
+
+
+def _score(model, belief, task, latent, beta, gains_unit, survival_weight: float = 0.0):
+    """(score, reward mean, reward std), each (N,)."""
+    phi = model.phi_unit(gains_unit, task, latent)
+    mean, std = _moments(phi, belief, jnp.asarray(model.config.cost_weights))
+    if survival_weight == 0.0:
+        return mean + beta * std, mean, std
+    o_mean, o_std = _moments(phi, belief, objective_weights(model, survival_weight))
+    return o_mean + beta * o_std, mean, std
 
 
 def candidates(key, gain_dim: int, previous, previous_valid, cfg: SearchConfig):
@@ -74,7 +99,7 @@ def refine(model, belief, task, latent, beta, starts, cfg: SearchConfig):
     """Projected gradient ascent from ``starts`` (K, G); returns the refined points (K, G)."""
 
     def total(g):
-        return jnp.sum(_score(model, belief, task, latent, beta, g)[0])
+        return jnp.sum(_score(model, belief, task, latent, beta, g, cfg.survival_weight)[0])
 
     grad = jax.grad(total)
 
@@ -92,12 +117,12 @@ def search(model: OccamModel, belief: Belief, task, latent, previous, previous_v
            cfg: SearchConfig):
     """Best normalised gains (G,) for one encoded context; returns (gains, SearchInfo)."""
     pts, valid = candidates(key, model.config.gain_dim, previous, previous_valid, cfg)
-    score, mean, std = _score(model, belief, task, latent, beta, pts)
+    score, mean, std = _score(model, belief, task, latent, beta, pts, cfg.survival_weight)
     score = jnp.where(valid, score, -jnp.inf)
     if cfg.refine_top_k > 0:
         _, top = jax.lax.top_k(score, cfg.refine_top_k)
         refined = refine(model, belief, task, latent, beta, pts[top], cfg)
-        r_score, r_mean, r_std = _score(model, belief, task, latent, beta, refined)
+        r_score, r_mean, r_std = _score(model, belief, task, latent, beta, refined, cfg.survival_weight)
         pts = jnp.concatenate([pts, refined])
         score, mean, std = (jnp.concatenate(p) for p in ((score, r_score), (mean, r_mean), (std, r_std)))
     best = jnp.argmax(score)

@@ -163,7 +163,10 @@ class System:
 
     Subclasses set the class-level description fields and implement the four pure methods.
     ``cost_weights`` r define the reward J = r . y_scaled that OCCAM maximises, where
-    y_scaled is the standard-scaled *inverted* metric vector.
+    y_scaled is the standard-scaled *inverted* metric vector.  Robots may name a
+    ``survival_metric``: the index of a metric that is 1.0 when the interval ended without a
+    crash and 0.0 otherwise (cost weight 0, so it is not part of the reported reward); the
+    search can value it (``SearchConfig.survival_weight``).
     """
 
     name: str = "system"
@@ -178,6 +181,7 @@ class System:
     history_names: tuple[str, ...] = ()
     task_dim: int = 0
     ood_joint_side: bool = False
+    survival_metric: int | None = None
 
     # -- sizes ---------------------------------------------------------------------------
     @property

@@ -19,7 +19,7 @@ from . import params as P
 from . import rigid_body as RB
 from . import trajectory as T
 
-METRIC_NAMES = ("position_error", "yaw_error", "pitch_roll", "thrust")
+METRIC_NAMES = ("position_error", "yaw_error", "pitch_roll", "thrust", "survived")
 HISTORY_NAMES = ("pos_err_x", "pos_err_y", "pos_err_z", "vel_x", "vel_y", "vel_z", "yaw", "yaw_rate", "cmd_thrust")
 
 
@@ -66,8 +66,9 @@ class QuadrotorSystem(System):
     gains: Box = Box(low=C.GAIN_LOW, high=C.GAIN_HIGH)
     nominal_gains: tuple[float, ...] = C.NOMINAL_GAINS
     metric_names: tuple[str, ...] = METRIC_NAMES
-    invert_metrics: tuple[bool, ...] = (True, True, True, True)
-    cost_weights: tuple[float, ...] = (0.5, 0.1, 0.3, 0.1)
+    invert_metrics: tuple[bool, ...] = (True, True, True, True, False)
+    cost_weights: tuple[float, ...] = (0.5, 0.1, 0.3, 0.1, 0.0)
+    survival_metric: int | None = 4
     history_length: int = 25
     history_names: tuple[str, ...] = HISTORY_NAMES
     task_dim: int = 0
@@ -172,7 +173,9 @@ class QuadrotorSystem(System):
 
         Each log row is taken at the start of a control step (state and the command computed
         from it).  After a crash the body state is frozen (time still runs), so every value
-        stays finite.
+        stays finite, and each later step's metric terms are the worst case (position error =
+        crash_pos_error, yaw error pi, tilt pi/2, the nominal maximum thrust): a crash never
+        looks like a calm short flight to the model.
         """
         params = jnp.asarray(params, jnp.float32)
         gains = jnp.asarray(gains, jnp.float32)
@@ -180,6 +183,8 @@ class QuadrotorSystem(System):
         ts = self.ctrl_dt
         use_l1 = self.controller == "l1"
         keys = jax.random.split(key, n_steps)
+        worst = jnp.asarray([self.crash_pos_error, jnp.pi, jnp.pi / 2, 4 * P.NOMINAL[4] * P.ROTOR_SPEED_MAX**2],
+                            jnp.float32)
 
         def step(s: QuadState, k):
             b = s.body
@@ -217,7 +222,7 @@ class QuadrotorSystem(System):
             crashed = s.crashed | bad
             keep = jax.tree.map(lambda a, o: jnp.where(crashed, o, a), (nb, w, l1), (b, s.rotor_speeds, s.l1))
             new = QuadState(body=keep[0], rotor_speeds=keep[1], l1=keep[2], t=s.t + ts, crashed=crashed)
-            metric = jnp.nan_to_num(metric, nan=1e3, posinf=1e3, neginf=1e3)
+            metric = jnp.where(s.crashed, worst, jnp.nan_to_num(metric, nan=1e3, posinf=1e3, neginf=1e3))
             row = jnp.nan_to_num(row, nan=0.0, posinf=1e3, neginf=-1e3)
             return new, StepLog(pos=b.pos, ref_pos=ref.pos, row=row, metric=metric, crashed=crashed)
 
@@ -241,8 +246,9 @@ class QuadrotorSystem(System):
     def run_steps(self, params, gains, task, state, key, n_steps: int) -> Segment:
         """Like :meth:`run_segment` for an explicit (static) number of control steps (>= H)."""
         state, log = self.rollout(params, gains, task, state, key, n_steps)
+        survived = (~state.crashed).astype(jnp.float32)
         return Segment(
-            metrics=jnp.mean(log.metric, axis=0),
+            metrics=jnp.append(jnp.mean(log.metric, axis=0), survived),
             context=Context(history=log.row[-self.history_length :], task=jnp.zeros((0,), jnp.float32)),
             state=state,
             crashed=state.crashed,
@@ -250,7 +256,8 @@ class QuadrotorSystem(System):
 
     def run_segment(self, params, gains, task, state, key) -> Segment:
         """One dT = segment_steps * ctrl_dt (4 s) interval; metrics raw
-        [mean ||pos err|| m, mean |yaw err| rad, mean ||(roll, pitch)|| rad, mean |u1| N]."""
+        [mean ||pos err|| m, mean |yaw err| rad, mean ||(roll, pitch)|| rad, mean |u1| N,
+        survived (1.0, or 0.0 once crashed)]."""
         return self.run_steps(params, gains, task, state, key, self.segment_steps)
 
     def run_initial(self, params, gains, task, state, key) -> Segment:

@@ -31,7 +31,7 @@ PARAM_SPACE = ParamSpace(
     full=Box(low=(-1.0, 0.8, 0.2, 0.05), high=(4.0, 1.1, 2.0, 0.5)),
 )
 NOMINAL_PARAMS = (0.0, 1.0, 1.0, 0.2)
-METRIC_NAMES = ("vx_error", "vy_error", "wz_error", "torque")
+METRIC_NAMES = ("vx_error", "vy_error", "wz_error", "torque", "survived")
 HISTORY_NAMES = ("vel_x", "vel_y", "vel_z", "ang_vel_x", "ang_vel_y", "ang_vel_z") + tuple(
     f"tau_{leg}_{j}" for leg in G.LEG_NAMES for j in ("hip", "thigh", "calf")
 )
@@ -89,8 +89,9 @@ class QuadrupedSystem(System):
     gains: Box = Box(low=C.GAIN_LOW, high=C.GAIN_HIGH)
     nominal_gains: tuple[float, ...] = C.NOMINAL_GAINS
     metric_names: tuple[str, ...] = METRIC_NAMES
-    invert_metrics: tuple[bool, ...] = (True, True, True, True)
-    cost_weights: tuple[float, ...] = (0.3, 0.3, 0.3, 0.1)
+    invert_metrics: tuple[bool, ...] = (True, True, True, True, False)
+    cost_weights: tuple[float, ...] = (0.3, 0.3, 0.3, 0.1, 0.0)
+    survival_metric: int | None = 4
     history_length: int = 20
     history_names: tuple[str, ...] = HISTORY_NAMES
     task_dim: int = 3
@@ -167,7 +168,9 @@ class QuadrupedSystem(System):
 
         Each log row is measured at the end of its control step.  After a crash the physical
         state is frozen (time still runs) and the logged velocities and torques are zero (the
-        original's convention), so metrics and history stay finite.  ``tuning`` overrides the
+        original's convention), so metrics and history stay finite; the torque metric of those
+        steps is charged the worst case (every joint at its torque limit), so a fallen robot
+        never looks like an effortless one to the model.  ``tuning`` overrides the
         controller's inner-loop constants ``self.tuning`` (it may be traced, e.g. for sweeps).
         """
         del key  # deterministic
@@ -179,6 +182,7 @@ class QuadrupedSystem(System):
         strength = params[1]
         d0 = G.mjx_data(*self._mj()).replace(qpos=state.qpos, qvel=state.qvel, qacc_warmstart=state.qacc_warmstart)
         cos_tilt = float(np.cos(self.crash_tilt))
+        worst_tau = float(np.linalg.norm(G.TORQUE_LIMIT))
 
         pol = self.policy_decimation
         tuning = self.tuning if tuning is None else tuning
@@ -225,7 +229,7 @@ class QuadrupedSystem(System):
             ok = ~crashed_new
             row = jnp.where(ok, jnp.concatenate([v_body, w_body, tau_mean]), 0.0)
             meas = jnp.where(ok, jnp.concatenate([v_head, wz[None]]), 0.0)
-            metric = jnp.concatenate([(meas - cmd) ** 2, jnp.where(ok, tau_norm, 0.0)[None]])
+            metric = jnp.concatenate([(meas - cmd) ** 2, jnp.where(ok, tau_norm, worst_tau)[None]])
             metric = jnp.nan_to_num(metric, nan=0.0, posinf=1e3, neginf=1e3)
             row = jnp.nan_to_num(row, nan=0.0, posinf=0.0, neginf=0.0)
             keep = lambda new, old: jax.tree.map(lambda a, o: jnp.where(crashed_new, o, a), new, old)  # noqa: E731
@@ -246,7 +250,7 @@ class QuadrupedSystem(System):
         """Like :meth:`run_segment` for an explicit (static) number of control steps (>= H)."""
         state, log = self.rollout(params, gains, task, state, key, n_steps)
         return Segment(
-            metrics=jnp.mean(log.metric, axis=0),
+            metrics=jnp.append(jnp.mean(log.metric, axis=0), (~state.crashed).astype(jnp.float32)),
             context=Context(history=log.row[-self.history_length:], task=jnp.asarray(task, jnp.float32)),
             state=state,
             crashed=state.crashed,
@@ -254,7 +258,8 @@ class QuadrupedSystem(System):
 
     def run_segment(self, params, gains, task, state, key) -> Segment:
         """One dT (segment_steps control steps, 3 s by default) with behaviour ``gains``; raw
-        metrics [mean (vx - cx)^2, mean (vy - cy)^2, mean (wz - cz)^2, mean ||tau||_2]."""
+        metrics [mean (vx - cx)^2, mean (vy - cy)^2, mean (wz - cz)^2, mean ||tau||_2, survived
+        (1.0, or 0.0 once crashed)]."""
         return self.run_steps(params, gains, task, state, key, self.segment_steps)
 
     def run_initial(self, params, gains, task, state, key) -> Segment:

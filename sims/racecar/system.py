@@ -63,9 +63,10 @@ class RaceCar(System):
     gain_names: tuple[str, ...] = ctl.GAIN_NAMES
     gains: Box = Box(ctl.GAIN_LOW, ctl.GAIN_HIGH)
     nominal_gains: tuple[float, ...] = ctl.NOMINAL
-    metric_names: tuple[str, ...] = ("tracking_error", "slip_fraction", "speed")
-    invert_metrics: tuple[bool, ...] = (True, True, False)
-    cost_weights: tuple[float, ...] = (0.8, 0.1, 0.1)
+    metric_names: tuple[str, ...] = ("tracking_error", "slip_fraction", "speed", "survived")
+    invert_metrics: tuple[bool, ...] = (True, True, False, False)
+    cost_weights: tuple[float, ...] = (0.8, 0.1, 0.1, 0.0)
+    survival_metric: int | None = 3
     history_length: int = 25
     history_names: tuple[str, ...] = HISTORY_NAMES
     task_dim: int = 25
@@ -166,8 +167,8 @@ class RaceCar(System):
         """Drive until the car's nearest waypoint is ``segment_length`` past the one it started
         at (<= max_steps steps).  The cone target starts 5 waypoints ahead and is carried along.
 
-        metrics (3,) = [mean |lateral error to the centreline|, fraction of steps with any
-        wheel skidding, mean speed]; crashed = |lateral error| >= crash_distance at some step
+        metrics (4,) = [mean |lateral error to the centreline|, fraction of steps with any
+        wheel skidding, mean speed, survived (1.0, or 0.0 after a crash)]; crashed = |lateral error| >= crash_distance at some step
         or the segment not finished within max_steps.  A crashed segment's metrics mix what was
         driven with the worst case for the uncovered fraction of the segment.
         """
@@ -201,9 +202,11 @@ class RaceCar(System):
         # speed 0), so a crash never looks like a good short segment to the model.
         progress = jnp.clip((sim.idx - start) / self.segment_length, 0.0, 1.0).astype(jnp.float32)
         worst = jnp.asarray([self.crash_distance, 1.0, 0.0], jnp.float32)
-        metrics = jnp.where(hit | ~finished, progress * driven + (1.0 - progress) * worst, driven)
+        crashed = hit | ~finished
+        metrics = jnp.where(crashed, progress * driven + (1.0 - progress) * worst, driven)
+        metrics = jnp.append(metrics, (~crashed).astype(jnp.float32))
         ctx = Context(history=_history(sim), task=self.task_features(task, sim.idx))
-        return Segment(metrics=metrics, context=ctx, state=sim, crashed=hit | ~finished)
+        return Segment(metrics=metrics, context=ctx, state=sim, crashed=crashed)
 
 
 def make_system(**options) -> RaceCar:

@@ -116,7 +116,7 @@ def test_nominal_tracking_ellipse(mjx_sys, mjx_segment):
     assert not bool(seg1.crashed) and not bool(seg2.crashed)
     assert float(seg2.state.t) == pytest.approx(8.0, abs=1e-4)  # reset-free clock
     m = np.asarray(seg2.metrics)
-    assert m.shape == (4,) and np.all(np.isfinite(m)) and np.all(m >= 0)
+    assert m.shape == (5,) and np.all(np.isfinite(m)) and np.all(m >= 0) and m[4] == 1.0
     assert 0.2 < m[3] < 0.5  # mean |thrust| near m g = 0.294 N
 
 
@@ -128,7 +128,7 @@ def test_history_is_last_rows_of_log(an_sys):
     assert h.shape == (25, 9) and seg.context.task.shape == (0,)
     np.testing.assert_allclose(h, np.asarray(log.row[-25:]), atol=1e-6)
     np.testing.assert_allclose(h[:, 0:3], np.asarray(log.pos[-25:] - log.ref_pos[-25:]), atol=1e-6)  # position ERROR
-    np.testing.assert_allclose(np.asarray(seg.metrics), np.asarray(log.metric.mean(0)), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(seg.metrics[:4]), np.asarray(log.metric.mean(0)), rtol=1e-5)
 
 
 def test_vmap_matches_single_and_crash_flags(mjx_sys, mjx_segment, mjx_segment_batched):
@@ -159,6 +159,11 @@ def test_vmap_matches_single_and_crash_flags(mjx_sys, mjx_segment, mjx_segment_b
     out2 = mjx_segment_batched(thetas, gains, tasks, out.state, keys)
     assert np.asarray(out2.crashed).tolist() == [False, False, True, True]
     assert np.all(np.isfinite(np.asarray(out2.metrics)))
+    # survived = 1 - crashed; an interval flown entirely after a crash is charged the worst case
+    k = mjx_sys.survival_metric
+    np.testing.assert_array_equal(np.asarray(out.metrics[:, k]), [1.0, 1.0, 0.0, 0.0])
+    worst = [mjx_sys.crash_pos_error, np.pi, np.pi / 2, 4 * 2.3e-8 * 2500.0**2, 0.0]
+    np.testing.assert_allclose(np.asarray(out2.metrics[2:]), [worst, worst], rtol=1e-5)
 
 
 def test_analytic_matches_mjx_closed_loop(mjx_sys, an_sys, mjx_segment):
@@ -231,7 +236,8 @@ def test_system_description_and_registry():
     assert s.name == "quadrotor" and hash(s) == hash(make_system())
     assert s.n_gains == 8 and s.gains.dim == 8 and len(s.nominal_gains) == 8
     assert s.gains.contains(np.array(s.nominal_gains))
-    assert s.metric_names == ("position_error", "yaw_error", "pitch_roll", "thrust") and all(s.invert_metrics)
+    assert s.metric_names == ("position_error", "yaw_error", "pitch_roll", "thrust", "survived")
+    assert all(s.invert_metrics[:4]) and not s.invert_metrics[s.survival_metric]
     assert s.cost_weights == (0.5, 0.1, 0.3, 0.1)
     assert s.history_length == 25 and s.history_dim == 9 and s.task_dim == 0
     assert get_system("quadrotor", controller="l1").controller == "l1"

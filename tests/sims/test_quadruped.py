@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from sims.quadruped import GAITS, NOMINAL_PARAMS, fixed_test_tasks, make_system, snap_gait
+from sims.quadruped.go1 import TORQUE_LIMIT
 
 NOM = np.asarray(NOMINAL_PARAMS, np.float32)
 FWD = np.array([0.5, 0.0, 0.0], np.float32)
@@ -36,7 +37,7 @@ def batch(sysm):
 
 
 def test_interface(sysm):
-    assert sysm.name == "quadruped" and sysm.n_gains == 7 and sysm.n_metrics == 4
+    assert sysm.name == "quadruped" and sysm.n_gains == 7 and sysm.n_metrics == 5
     assert sysm.history_length == 20 and sysm.history_dim == 18 and sysm.task_dim == 3
     assert sysm.params.dim == 4 and sysm.params.full.high[3] == 0.5
     assert hash(sysm) == hash(make_system())
@@ -96,6 +97,8 @@ def test_weak_motors_crash_with_finite_outputs(batch):
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(state))
     k = int(np.argmax(log.crashed[4]))
     np.testing.assert_array_equal(log.row[4, k:], 0.0)  # measured velocities/torques zero after the fall
+    # ... while the torque metric is charged every joint at its limit
+    np.testing.assert_allclose(log.metric[4, k:, 3], np.linalg.norm(TORQUE_LIMIT), rtol=1e-6)
 
 
 def test_vmap_equals_single_call(sysm, batch):
@@ -106,7 +109,8 @@ def test_vmap_equals_single_call(sysm, batch):
     st = sysm.init_state(NOM, FWD, jax.random.PRNGKey(0))
     one = jax.jit(lambda th, c, s: sysm.run_steps(th, g, c, s, jax.random.PRNGKey(0), 20))
     seg = one(jnp.asarray(THETAS[1]), jnp.asarray(CMDS[1]), st)
-    np.testing.assert_allclose(np.asarray(seg.metrics), log.metric[1, :20].mean(axis=0), rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(seg.metrics[:4]), log.metric[1, :20].mean(axis=0), rtol=1e-3, atol=1e-4)
+    assert float(seg.metrics[sysm.survival_metric]) == 1.0
     np.testing.assert_allclose(np.asarray(seg.context.history), log.row[1, :20], rtol=1e-3, atol=1e-3)
     np.testing.assert_array_equal(np.asarray(seg.context.task), CMDS[1])
     assert seg.context.history.shape == (20, 18) and not bool(seg.crashed)

@@ -190,7 +190,8 @@ def test_nominal_gains_drive_training_cars(segments):
     assert not np.asarray(a.crashed).any() and not np.asarray(b.crashed).any()
     for seg in (a, b):
         m = np.asarray(seg.metrics)
-        assert m.shape == (8, 3) and np.all(np.isfinite(m))
+        assert m.shape == (8, 4) and np.all(np.isfinite(m))
+        assert np.all(m[:, 3] == 1.0)  # survived
         assert np.all(m[:, 0] < trk.HALF_WIDTH)  # mean |lateral error| stays on the road
         assert np.all((m[:, 1] >= 0) & (m[:, 1] <= 1)) and np.all(m[:, 2] > 5.0)
         assert seg.context.history.shape == (8, 25, 6) and seg.context.task.shape == (8, 25)
@@ -226,7 +227,7 @@ def test_crash_is_flagged_with_finite_metrics(system, bank):
     theta = jnp.asarray(TRAIN_CARS[0])
     task = trk.take(bank, 0)
     s = jax.jit(lambda: system.run_segment(theta, reckless, task, system.init_state(theta, task)))()
-    assert bool(s.crashed)
+    assert bool(s.crashed) and float(s.metrics[system.survival_metric]) == 0.0
     assert np.all(np.isfinite(np.asarray(s.metrics)))
     assert np.all(np.isfinite(np.asarray(s.context.history))) and np.all(np.isfinite(np.asarray(s.context.task)))
     # the uncovered part of the segment is charged the worst case: a crash scores below the

@@ -238,7 +238,7 @@ def test_system_description_and_registry():
     assert s.gains.contains(np.array(s.nominal_gains))
     assert s.metric_names == ("position_error", "yaw_error", "pitch_roll", "thrust", "survived")
     assert all(s.invert_metrics[:4]) and not s.invert_metrics[s.survival_metric]
-    assert s.cost_weights == (0.5, 0.1, 0.3, 0.1)
+    assert s.cost_weights == (0.5, 0.1, 0.3, 0.1, 0.0)
     assert s.history_length == 25 and s.history_dim == 9 and s.task_dim == 0
     assert get_system("quadrotor", controller="l1").controller == "l1"
     with pytest.raises(ValueError):

@@ -93,8 +93,9 @@ CONFIGS = {
         n_test=16,  # x 6 test tracks (seeds 10001-10006), as the original ood_tasks_4
         seeds=(0, 1, 2),
         n_trials=20,  # 20 segments of 75 waypoints = 5 laps
-        # the most risk-averse schedule of the grid won on validation (results/racecar/sensitivity.md)
-        search=SearchConfig(**_SEARCH, **_linear_beta(-1.0, -3.0)),
+        # chosen on validation (results/racecar/sensitivity.md): a constant mild risk aversion, and a
+        # crash valued at 10 reward units (~ the reward of the 10-20 segments a crash forfeits)
+        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=10.0),
         x_per_trial=75 / 300,
         x_label="laps driven",
         embed_param=2,  # friction limit

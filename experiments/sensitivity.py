@@ -26,8 +26,10 @@ from occam_jax.evaluate import evaluate
 
 BETA0 = (0.0, 0.5, 1.0, 2.0)
 BETA_END = (0.0, -0.5, -1.0)
-# Robots: a crash ends the run, so the grid leans risk-averse (beta < 0 penalises uncertainty).
-ROBOT_SCHEDULES = ((0.1, -0.3), (0.0, -1.0), (-0.5, -0.5), (-1.0, -1.0), (-2.0, -2.0), (-1.0, -3.0))
+# Robots: a crash ends the run, so the grid leans risk-averse (beta < 0 penalises uncertainty)
+# and values survival (third entry: survival weight in reward units).
+ROBOT_SCHEDULES = ((-0.5, -0.5, 0.0), (-0.5, -0.5, 3.0), (-0.5, -0.5, 10.0), (0.0, -1.0, 10.0),
+                   (-1.0, -3.0, 10.0), (-1.0, -3.0, 20.0))
 
 
 def main(argv=None) -> int:

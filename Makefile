@@ -2,7 +2,8 @@
 SYSTEM ?= branin
 PY := .venv/bin/python
 STAMP := .venv/.installed
-RUN := $(PY) -m experiments.run
+# N_TASKS=1500 runs a dataset size other than the config's (results/<system>_<N>tasks/)
+RUN := $(PY) -m experiments.run $(if $(N_TASKS),--n-tasks $(N_TASKS))
 
 .PHONY: venv dataset train train-nll eval all smoke test test-slow bench clean
 

@@ -140,7 +140,8 @@ CONFIGS = {
         n_test=15,  # x the 8 test commands
         seeds=(0, 1, 2),
         n_trials=20,
-        search=SearchConfig(**_SEARCH, **_linear_beta(-1.0, -3.0)),  # the race car's validated choice
+        # the race car's validated choice (a validation grid here would cost ~4 min per setting)
+        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=10.0),
         x_per_trial=3.0,
         x_label="time (s)",
         embed_param=0,  # payload

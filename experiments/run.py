@@ -157,7 +157,7 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
               f"{time.time() - t0:.1f} s")
     if is_robot(system):
         write_robot_reports(cfg, root, system, results, params)
-        for extra in cfg.extras:
+        for extra in cfg.extras if not only else ():
             extras.run(extra, cfg, root, system, methods(cfg, root, system), model.scalers, progress)
     else:
         write_reports(cfg, root, system, results)
@@ -168,15 +168,17 @@ def write_robot_reports(cfg: ExperimentConfig, root: Path, system, results: dict
     main = {k: v for k, v in results.items() if k != "OCCAM + refine"}
     md = report.write_table(report.robot_rows(main, cfg.last_k), root / "table",
                             f"{system.name}: out-of-distribution test set, {len(cfg.seeds)} seeds")
-    report.write_table(report.robot_rows({k: results[k] for k in ("OCCAM", "OCCAM + refine")}, cfg.last_k),
-                       root / "search", f"{system.name}: random search vs + gradient refinement (equal budget)")
+    if "OCCAM" in results and "OCCAM + refine" in results:
+        report.write_table(report.robot_rows({k: results[k] for k in ("OCCAM", "OCCAM + refine")}, cfg.last_k),
+                           root / "search", f"{system.name}: random search vs + gradient refinement (equal budget)")
     report.plot_reward_curve(main, root / "reward_curve.png", cfg.x_per_trial, cfg.x_label,
                              f"{system.name}: reward minus Nominal (out of distribution)")
     report.plot_raw_metrics(main, system.metric_names, root / "raw_metrics.png", cfg.x_per_trial, cfg.x_label,
                             f"{system.name}: raw metrics of runs not crashed")
     name = system.params.names[cfg.embed_param]
-    report.plot_weight_embedding(results["OCCAM"], params, cfg.embed_param, name, root / "weight_embedding.png",
-                                 f"{system.name}: adapted basis weights (PCA), coloured by {name}")
+    if "OCCAM" in results:
+        report.plot_weight_embedding(results["OCCAM"], params, cfg.embed_param, name, root / "weight_embedding.png",
+                                     f"{system.name}: adapted basis weights (PCA), coloured by {name}")
     print(md)
 
 
@@ -206,13 +208,21 @@ def main(argv=None) -> int:
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, for a quick check")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--fresh", action="store_true", help="delete this system's results first")
+    ap.add_argument("--n-tasks", type=int, default=None,
+                    help="dataset size in tasks instead of the config's (e.g. 1500, the paper's, for the "
+                         "quadruped); results go to <results>/<system>_<N>tasks/")
+    ap.add_argument("--only", default=None, help="eval: comma-separated method names to run (default: all)")
     args = ap.parse_args(argv)
     try:
         cfg = get_config(args.system, smoke=args.smoke)
+        if args.n_tasks is not None:
+            if args.n_tasks < 20:
+                raise ValueError(f"--n-tasks must be >= 20 (training holds out 5% of the tasks), got {args.n_tasks}")
+            cfg = cfg.scaled(n_tasks=args.n_tasks)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    root = Path(args.results) / args.system
+    root = Path(args.results) / (args.system if args.n_tasks is None else f"{args.system}_{args.n_tasks}tasks")
     if args.fresh and root.exists():
         shutil.rmtree(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -227,7 +237,7 @@ def main(argv=None) -> int:
             elif stage == "train-nll":
                 stage_train(cfg, root, progress, phase2_loss="nll")
             else:
-                stage_eval(cfg, root, progress)
+                stage_eval(cfg, root, progress, only=args.only.split(",") if args.only else None)
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -15,13 +15,14 @@ import dataclasses
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from experiments import report
 from experiments.configs import get_config
 from experiments.run import is_robot, system_of, test_set
 from occam_jax import checkpoint
-from occam_jax.adapters import OccamAdapter
+from occam_jax.adapters import NominalAdapter, OccamAdapter
 from occam_jax.evaluate import evaluate
 
 BETA0 = (0.0, 0.5, 1.0, 2.0)
@@ -74,6 +75,16 @@ def main(argv=None) -> int:
         rows.append(row)
         print(row)
     best = min(rows, key=lambda r: r["_validation"])
+    if robot:  # the fixed nominal gains, for reference (not a candidate)
+        nominal = NominalAdapter(system.gains.normalise(jnp.asarray(system.nominal_gains)))
+        ref = dict(beta0="Nominal", beta_last="-", survival_weight="-")
+        for name, (p, t) in dict(validation=(val_params, val_tasks), test=(test_params, test_tasks)).items():
+            ep = evaluate(system, nominal, model.scalers, p, t, seeds, cfg.n_trials, progress=False)
+            r = report.trial_rewards(ep)[ep.launched][:, -cfg.last_k:].mean(-1)
+            crash = 100 * ep.crashed[ep.launched].any(-1).mean()
+            ref[f"{name} final reward"] = f"{r.mean():.3f} ± {r.std():.3f} ({crash:.0f}% crash)"
+        ref["_validation"] = ref["_test"] = 0.0
+        rows.append(ref)
     for r in rows:
         r["chosen"] = "<-" if r is best else ""
         r.pop("_validation"), r.pop("_test")

@@ -117,9 +117,9 @@ CONFIGS = {
         n_test=16,  # 15 out-of-distribution vectors + a Hummingbird-class vehicle, x 3 test ellipses
         seeds=(0, 1, 2, 3, 4),
         n_trials=20,  # as the real-Crazyflie runs (facts file 3.2)
-        # Robots: a mild optimism that turns risk-averse (a crash ends the run); the original's
-        # quadrotor hint was a constant +0.05 on the variance.
-        search=SearchConfig(**_SEARCH, **_linear_beta(0.1, -0.3)),
+        # chosen on validation (results/quadrotor/sensitivity.md): constant mild risk aversion and no
+        # survival term; every candidate was within noise there (the original's hint: +0.05 on the variance)
+        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=0.0),
         x_per_trial=4.0,
         x_label="flight time (s)",
         embed_param=0,  # mass

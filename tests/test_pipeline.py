@@ -54,3 +54,13 @@ def test_cli_errors_are_clear(tmp_path):
     p = subprocess.run([sys.executable, "-m", "experiments.run", "train", "--system", "branin", "--results",
                         str(tmp_path)], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2 and "dataset not found" in p.stderr
+    p = subprocess.run([sys.executable, "-m", "experiments.run", "dataset", "--system", "branin", "--n-tasks", "5",
+                        "--results", str(tmp_path)], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 2 and "--n-tasks" in p.stderr
+
+
+def test_n_tasks_runs_another_dataset_size_in_its_own_folder(tmp_path):
+    assert run.main(["dataset", "--system", "branin", "--smoke", "--n-tasks", "40", "--results", str(tmp_path),
+                     "--no-progress"]) == 0
+    data = np.load(tmp_path / "branin_40tasks" / "dataset" / "dataset.npz")
+    assert data["gains"].shape[0] == 40 and not (tmp_path / "branin").exists()

@@ -36,6 +36,7 @@ class ExperimentConfig:
     last_k: int = 5  # Table 10: "average value over the last 5 trials"
     search: SearchConfig = SearchConfig()
     n_replay: int = 0  # facts file hint: num_replay_steps = 0
+    warm_start: bool = False  # OCCAM runs the nominal gains at trial 0, then searches (as adapt_gains users do)
     # robot reports
     x_per_trial: float = 1.0  # x-axis unit of one trial in the reward curves
     x_label: str = "trial"

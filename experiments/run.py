@@ -96,7 +96,8 @@ def methods(cfg: ExperimentConfig, root: Path, system) -> dict:
     phase1 = checkpoint.load_model(root / "model_phase1")
 
     def occam(m, search=cfg.search, **kw):
-        return OccamAdapter(m, search, n_replay=cfg.n_replay, replay_size=32 if cfg.n_replay else 0, **kw), system
+        return OccamAdapter(m, search, n_replay=cfg.n_replay, replay_size=32 if cfg.n_replay else 0,
+                            first_gains=first_gains(cfg, system), **kw), system
 
     out = {
         "OCCAM": occam(model),
@@ -112,6 +113,11 @@ def methods(cfg: ExperimentConfig, root: Path, system) -> dict:
         if system.name == "quadrotor":  # L1-adaptive = nominal gains on the L1-augmented controller
             out["L1-adaptive"] = (nominal, get_system(cfg.system, **{**dict(cfg.system_options), "controller": "l1"}))
     return out
+
+
+def first_gains(cfg: ExperimentConfig, system):
+    """The normalised nominal gains if the config warm-starts OCCAM with them at trial 0, else None."""
+    return system.gains.normalise(jnp.asarray(system.nominal_gains, jnp.float32)) if cfg.warm_start else None
 
 
 def is_robot(system) -> bool:

@@ -20,7 +20,7 @@ import numpy as np
 
 from experiments import report
 from experiments.configs import get_config
-from experiments.run import is_robot, system_of, test_set
+from experiments.run import first_gains, is_robot, system_of, test_set
 from occam_jax import checkpoint
 from occam_jax.adapters import NominalAdapter, OccamAdapter
 from occam_jax.evaluate import evaluate
@@ -40,8 +40,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--schedules", default=None,
                     help="'b0:b1[:w_s],...' instead of the default grid (w_s: survival weight, default the config's)")
+    ap.add_argument("--warm-start", action="store_true", help="trial 0 runs the nominal gains (ExperimentConfig.warm_start)")
     args = ap.parse_args(argv)
     cfg = get_config(args.system)
+    if args.warm_start:
+        cfg = cfg.scaled(warm_start=True)
     root = Path(args.results) / args.system
     system = system_of(cfg)
     model = checkpoint.load_model(root / "model")
@@ -59,7 +62,8 @@ def main(argv=None) -> int:
     for b0, b1, *rest in schedules:
         w_s = rest[0] if rest else cfg.search.survival_weight
         step = (b1 - b0) / max(cfg.n_trials - 1, 1)
-        adapter = OccamAdapter(model, dataclasses.replace(cfg.search, beta0=b0, beta_step=step, survival_weight=w_s))
+        adapter = OccamAdapter(model, dataclasses.replace(cfg.search, beta0=b0, beta_step=step, survival_weight=w_s),
+                               first_gains=first_gains(cfg, system))
         row = dict(beta0=b0, beta_last=b1, survival_weight=w_s)
         for name, (p, t) in dict(validation=(val_params, val_tasks), test=(test_params, test_tasks)).items():
             ep = evaluate(system, adapter, model.scalers, p, t, seeds, cfg.n_trials, progress=False)

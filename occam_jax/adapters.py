@@ -20,7 +20,7 @@ from flax import struct
 
 from occam_jax.filter import Belief, masked_update
 from occam_jax.model import OccamModel
-from occam_jax.search import SearchConfig, SearchInfo, search
+from occam_jax.search import SearchConfig, SearchInfo, reward_moments, search
 from occam_jax.system import Context
 
 
@@ -46,6 +46,9 @@ class OccamAdapter:
     adapt: bool = struct.field(pytree_node=False, default=True)  # False: context-only
     n_replay: int = struct.field(pytree_node=False, default=0)  # extra replay updates per observation
     replay_size: int = struct.field(pytree_node=False, default=0)
+    # (G,) normalised gains run at trial 0 instead of searching (e.g. the nominal gains the robot
+    # launched with): the first search then starts from one real observation of this robot
+    first_gains: jax.Array | None = None
 
     def init(self, context: Context, key=None) -> OccamState:
         del key
@@ -72,6 +75,13 @@ class OccamAdapter:
         task, latent = self.model.encode(context)
         gains, info = search(self.model, state.belief, task, latent, state.previous, state.previous_valid,
                              self.beta(state), key, self.search)
+        if self.first_gains is not None:
+            first = state.trial == 0
+            g0 = jnp.asarray(self.first_gains, gains.dtype)
+            mean, std = reward_moments(self.model, state.belief, task, latent, g0[None])
+            gains = jnp.where(first, g0, gains)
+            info = info._replace(mean_reward=jnp.where(first, mean[0], info.mean_reward),
+                                 std_reward=jnp.where(first, std[0], info.std_reward))
         return gains, state.replace(task=task, latent=latent), info
 
     def observe(self, state: OccamState, gains_unit, y_scaled, valid, key) -> OccamState:

@@ -113,3 +113,25 @@ def test_nan_under_jit_never_poisons_the_belief(tiny_branin):
     np.testing.assert_array_equal(new.belief.mean, state.belief.mean)
     np.testing.assert_array_equal(new.belief.cov, state.belief.cov)
     assert np.all(np.isfinite(gains))
+
+
+def test_first_gains_run_at_trial_zero_then_the_search_takes_over(tiny_branin):
+    from occam_jax.adapters import OccamAdapter
+
+    model, system = tiny_branin["model"], tiny_branin["system"]
+    g0 = jnp.asarray([0.3, 0.7])
+    plain = OccamAdapter(model, CFG.search)
+    warm = OccamAdapter(model, CFG.search, first_gains=g0)
+    ctx = Context(jnp.zeros((0, 0)), jnp.zeros((0,)))
+    key = jax.random.PRNGKey(0)
+    s = warm.init(ctx)
+    g, s, info = jax.jit(warm.propose)(s, ctx, key)
+    np.testing.assert_array_equal(g, g0)
+    # the reported prediction is the model's prediction for the gains actually run
+    mean, _ = occam_jax.search.reward_moments(model, s.belief, jnp.zeros(0), jnp.zeros(0), g0[None])
+    np.testing.assert_allclose(info.mean_reward, mean[0], rtol=1e-6)
+    s = warm.observe(s, g, jnp.zeros(1), True, key)
+    g1, _, _ = warm.propose(s, ctx, key)
+    p = plain.observe(plain.init(ctx), g, jnp.zeros(1), True, key)
+    np.testing.assert_allclose(g1, plain.propose(p, ctx, key)[0])  # from trial 1 on: the plain search
+    assert not np.allclose(g1, g0)

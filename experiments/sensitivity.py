@@ -41,6 +41,7 @@ def main(argv=None) -> int:
     ap.add_argument("--schedules", default=None,
                     help="'b0:b1[:w_s],...' instead of the default grid (w_s: survival weight, default the config's)")
     ap.add_argument("--warm-start", action="store_true", help="trial 0 runs the nominal gains (ExperimentConfig.warm_start)")
+    ap.add_argument("--validation-only", action="store_true", help="skip the test-set columns (faster)")
     args = ap.parse_args(argv)
     cfg = get_config(args.system)
     if args.warm_start:
@@ -58,6 +59,9 @@ def main(argv=None) -> int:
     schedules = ROBOT_SCHEDULES if robot else [(b0, b1) for b0 in BETA0 for b1 in BETA_END]
     if args.schedules:
         schedules = [tuple(float(v) for v in item.split(":")) for item in args.schedules.split(",")]
+    sets = dict(validation=(val_params, val_tasks))
+    if not args.validation_only:
+        sets["test"] = (test_params, test_tasks)
     rows = []
     for b0, b1, *rest in schedules:
         w_s = rest[0] if rest else cfg.search.survival_weight
@@ -65,7 +69,7 @@ def main(argv=None) -> int:
         adapter = OccamAdapter(model, dataclasses.replace(cfg.search, beta0=b0, beta_step=step, survival_weight=w_s),
                                first_gains=first_gains(cfg, system))
         row = dict(beta0=b0, beta_last=b1, survival_weight=w_s)
-        for name, (p, t) in dict(validation=(val_params, val_tasks), test=(test_params, test_tasks)).items():
+        for name, (p, t) in sets.items():
             ep = evaluate(system, adapter, model.scalers, p, t, seeds, cfg.n_trials, progress=False)
             if robot:  # higher is better: final reward with crashes counted as 0, and crash %
                 r = report.trial_rewards(ep)[ep.launched][:, -cfg.last_k:].mean(-1)
@@ -82,7 +86,7 @@ def main(argv=None) -> int:
     if robot:  # the fixed nominal gains, for reference (not a candidate)
         nominal = NominalAdapter(system.gains.normalise(jnp.asarray(system.nominal_gains)))
         ref = dict(beta0="Nominal", beta_last="-", survival_weight="-")
-        for name, (p, t) in dict(validation=(val_params, val_tasks), test=(test_params, test_tasks)).items():
+        for name, (p, t) in sets.items():
             ep = evaluate(system, nominal, model.scalers, p, t, seeds, cfg.n_trials, progress=False)
             r = report.trial_rewards(ep)[ep.launched][:, -cfg.last_k:].mean(-1)
             crash = 100 * ep.crashed[ep.launched].any(-1).mean()
@@ -91,7 +95,7 @@ def main(argv=None) -> int:
         rows.append(ref)
     for r in rows:
         r["chosen"] = "<-" if r is best else ""
-        r.pop("_validation"), r.pop("_test")
+        r.pop("_validation"), r.pop("_test", None)
     md = report.write_table(rows, root / "sensitivity",
                             f"{system.name}: beta schedule (linear beta0 -> beta_last over {cfg.n_trials} trials) "
                             f"and survival weight, chosen on validation")

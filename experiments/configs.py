@@ -119,8 +119,7 @@ CONFIGS = {
         seeds=(0, 1, 2, 3, 4),
         n_trials=20,  # as the real-Crazyflie runs (facts file 3.2)
         # chosen on validation (results/quadrotor/sensitivity.md): constant mild risk aversion, no
-        # survival term, and the nominal gains at trial 0 (validation 0.963 vs 0.761 without them;
-        # a third of the crashes came at trial 0, from the prior alone)
+        # survival term, and the nominal gains at trial 0 (validation 0.963 vs 0.761 without them)
         search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=0.0),
         warm_start=True,
         x_per_trial=4.0,

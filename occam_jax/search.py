@@ -6,9 +6,9 @@ beta < 0 is risk-averse).  The second term values the predicted probability of f
 interval without a crash (the system's ``survival_metric`` s, a 0/1 metric with standard
 deviation std_s in the training data) at ``survival_weight`` reward units: a crash ends a run,
 so it costs every later interval's reward, which the one-interval reward r . y cannot see.
-Candidates are ``n_samples`` uniform draws plus the previous optima and jittered copies of them (a fixed-size
-ring buffer keeps shapes static).  Optionally the best ``refine_top_k`` candidates are refined by
-projected gradient ascent on the same score through the differentiable model.
+Candidates are ``n_samples`` uniform draws plus the previous optima and jittered copies of them
+(a fixed-size ring buffer keeps shapes static).  Optionally the best ``refine_top_k`` candidates
+are refined by projected gradient ascent on the same score through the differentiable model.
 """
 from __future__ import annotations
 

@@ -130,8 +130,9 @@ CONFIGS = {
     ),
     "quadruped": ExperimentConfig(
         system="quadruped",
-        # MJX runs ~23k Go1 physics steps/s here: 1500 x 64 points (6 s each) is about 1.5 h, so the
-        # default is 200 tasks (~12.8k points); the paper's size is one flag away (`make ... N_TASKS=1500`).
+        # MJX runs ~33k Go1 physics steps/s here: 1500 x 64 points (6 s each) took 61 min, so the
+        # default is 200 tasks (~12.8k points, 8 min); the paper's size is one flag away
+        # (`make dataset train eval SYSTEM=quadruped N_TASKS=1500`).
         n_tasks=200,
         chunk_tasks=10,
         hidden=(64, 64, 64),

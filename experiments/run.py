@@ -108,16 +108,21 @@ def methods(cfg: ExperimentConfig, root: Path, system) -> dict:
     if (root / "model_nll" / "model.json").exists():
         out["OCCAM (NLL loss)"] = occam(checkpoint.load_model(root / "model_nll"))
     if is_robot(system):  # the fixed-gain baselines
-        nominal = NominalAdapter(system.gains.normalise(jnp.asarray(system.nominal_gains)))
+        nominal = NominalAdapter(nominal_unit(system))
         out["Nominal"] = (nominal, system)
         if system.name == "quadrotor":  # L1-adaptive = nominal gains on the L1-augmented controller
             out["L1-adaptive"] = (nominal, get_system(cfg.system, **{**dict(cfg.system_options), "controller": "l1"}))
     return out
 
 
+def nominal_unit(system):
+    """The system's nominal gains in the normalised box, (G,)."""
+    return system.gains.normalise(jnp.asarray(system.nominal_gains, jnp.float32))
+
+
 def first_gains(cfg: ExperimentConfig, system):
     """The normalised nominal gains if the config warm-starts OCCAM with them at trial 0, else None."""
-    return system.gains.normalise(jnp.asarray(system.nominal_gains, jnp.float32)) if cfg.warm_start else None
+    return nominal_unit(system) if cfg.warm_start else None
 
 
 def is_robot(system) -> bool:

@@ -15,12 +15,11 @@ import dataclasses
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments import report
 from experiments.configs import get_config
-from experiments.run import first_gains, is_robot, system_of, test_set
+from experiments.run import first_gains, is_robot, nominal_unit, system_of, test_set
 from occam_jax import checkpoint
 from occam_jax.adapters import NominalAdapter, OccamAdapter
 from occam_jax.evaluate import evaluate
@@ -31,6 +30,13 @@ BETA_END = (0.0, -0.5, -1.0)
 # and values survival (third entry: survival weight in reward units).
 ROBOT_SCHEDULES = ((-0.5, -0.5, 0.0), (-0.5, -0.5, 3.0), (-0.5, -0.5, 10.0), (0.0, -1.0, 10.0),
                    (-1.0, -3.0, 10.0), (-1.0, -3.0, 20.0))
+
+
+def robot_score(ep, last_k: int) -> tuple[str, float]:
+    """("mean ± std (crash %)", mean) of the final reward over launched runs, crashes counted as 0."""
+    r = report.trial_rewards(ep)[ep.launched][:, -last_k:].mean(-1)
+    crash = 100 * ep.crashed[ep.launched].any(-1).mean()
+    return f"{r.mean():.3f} ± {r.std():.3f} ({crash:.0f}% crash)", float(r.mean())
 
 
 def main(argv=None) -> int:
@@ -71,11 +77,9 @@ def main(argv=None) -> int:
         row = dict(beta0=b0, beta_last=b1, survival_weight=w_s)
         for name, (p, t) in sets.items():
             ep = evaluate(system, adapter, model.scalers, p, t, seeds, cfg.n_trials, progress=False)
-            if robot:  # higher is better: final reward with crashes counted as 0, and crash %
-                r = report.trial_rewards(ep)[ep.launched][:, -cfg.last_k:].mean(-1)
-                crash = 100 * ep.crashed[ep.launched].any(-1).mean()
-                row[f"{name} final reward"] = f"{r.mean():.3f} ± {r.std():.3f} ({crash:.0f}% crash)"
-                row[f"_{name}"] = -float(r.mean())
+            if robot:  # higher is better
+                row[f"{name} final reward"], mean = robot_score(ep, cfg.last_k)
+                row[f"_{name}"] = -mean
             else:  # lower is better: raw value over the last trials
                 final = ep.metrics[..., -cfg.last_k:, 0].mean(-1) * scale
                 row[f"{name} last-{cfg.last_k}"] = f"{final.mean():.3g} ± {final.std():.3g}"
@@ -84,13 +88,11 @@ def main(argv=None) -> int:
         print(row)
     best = min(rows, key=lambda r: r["_validation"])
     if robot:  # the fixed nominal gains, for reference (not a candidate)
-        nominal = NominalAdapter(system.gains.normalise(jnp.asarray(system.nominal_gains)))
+        nominal = NominalAdapter(nominal_unit(system))
         ref = dict(beta0="Nominal", beta_last="-", survival_weight="-")
         for name, (p, t) in sets.items():
             ep = evaluate(system, nominal, model.scalers, p, t, seeds, cfg.n_trials, progress=False)
-            r = report.trial_rewards(ep)[ep.launched][:, -cfg.last_k:].mean(-1)
-            crash = 100 * ep.crashed[ep.launched].any(-1).mean()
-            ref[f"{name} final reward"] = f"{r.mean():.3f} ± {r.std():.3f} ({crash:.0f}% crash)"
+            ref[f"{name} final reward"] = robot_score(ep, cfg.last_k)[0]
         ref["_validation"] = ref["_test"] = 0.0
         rows.append(ref)
     for r in rows:

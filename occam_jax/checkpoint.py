@@ -1,8 +1,13 @@
 """Orbax checkpoints: resumable training state, and the deployable model bundle.
 
 A model checkpoint is a folder holding the arrays (orbax ``StandardSave`` of the model's state
-dict) and ``model.json`` with the static :class:`ModelConfig`, so :func:`load_model` needs
-nothing but the path.
+dict) and ``model.json`` with the static :class:`ModelConfig` and the fingerprint of what made
+the model, so :func:`load_model` needs nothing but the path.
+
+A training checkpoint (:class:`TrainingCheckpoints`) is one orbax step per finished chunk: the
+whole train state as arrays, plus JSON metadata (epochs done, the caller's fingerprint, the
+setup hash).  Output made from other inputs than the current ones is never reused silently: it
+raises :class:`StaleOutputError`, whose message names the folder and the fix.
 """
 from __future__ import annotations
 
@@ -20,6 +25,23 @@ from occam_jax.model import ModelConfig, OccamModel, Scalers, init_model
 _FORMAT = "occam-jax-model/1"
 
 
+class StaleOutputError(ValueError):
+    """Stored output (a checkpoint, a model) was made from other inputs than the current ones."""
+
+
+def _short(err: BaseException) -> str:
+    """First line of an exception message (orbax errors can span pages)."""
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0] if text else ''}"[:300]
+
+
+def check_fingerprint(folder, found, expected, what: str = "output") -> None:
+    """Raise :class:`StaleOutputError` unless ``found == expected`` (None found = made before fingerprints)."""
+    if found != expected:
+        raise StaleOutputError(f"{folder} holds {what} made from other inputs (fingerprint {found!r}, expected "
+                               f"{expected!r}); delete it or rerun with --fresh")
+
+
 def _to_tree(x) -> dict:
     """Flat {path: array} state dict without zero-size leaves (orbax cannot store them)."""
     flat = traverse_util.flatten_dict(serialization.to_state_dict(x), sep="/")
@@ -34,42 +56,78 @@ def _from_tree(template, tree: dict):
 
 
 class TrainingCheckpoints:
-    """Keeps the last few training states under ``directory``; each step = epochs done."""
+    """The last few training states under ``directory``; each step = epochs done.
+
+    Use as a context manager (or call :meth:`close`): it owns orbax's background threads.
+    """
 
     def __init__(self, directory, max_to_keep: int = 2):
         self.directory = Path(directory).absolute()
+        if self.directory.exists() and not self.directory.is_dir():
+            raise ValueError(f"training checkpoint folder {self.directory} is a file; delete it")
         self.manager = ocp.CheckpointManager(
             self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
         )
 
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        self.manager.close()
+
     def latest(self):
         return self.manager.latest_step()
 
-    def save(self, step: int, state: dict, meta: dict) -> None:
+    def save(self, step: int, state, meta: dict) -> None:
         self.manager.save(
             step, args=ocp.args.Composite(state=ocp.args.StandardSave(_to_tree(state)), meta=ocp.args.JsonSave(meta))
         )
         self.manager.wait_until_finished()
 
-    def restore(self, template: dict):
-        step = self.latest()
+    def read_meta(self, step: int | None = None) -> dict:
+        """The JSON metadata of ``step`` (default: the latest) without reading its arrays."""
+        step = self.latest() if step is None else step
         try:
-            out = self.manager.restore(
-                step,
-                args=ocp.args.Composite(state=ocp.args.StandardRestore(_to_tree(template)), meta=ocp.args.JsonRestore()),
-            )
+            out = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+            meta = out["meta"]
+            if not isinstance(meta, dict):
+                raise ValueError(f"metadata is a {type(meta).__name__}, not a dict")
         except Exception as err:
-            raise ValueError(f"training checkpoint {self.directory}/{step} is corrupt ({err}); delete it") from err
-        return _from_tree(template, out["state"]), out["meta"]
+            raise ValueError(f"training checkpoint {self.directory / str(step)} is corrupt ({_short(err)}); "
+                             "delete the folder or rerun with --fresh") from None
+        return meta
+
+    def restore(self, template, expect: dict | None = None):
+        """(state shaped like ``template``, meta) of the latest step.
+
+        ``expect``: metadata entries (e.g. ``fingerprint``, ``setup``) that must match, else
+        :class:`StaleOutputError`; checked before the arrays are read.
+        """
+        step = self.latest()
+        if step is None:
+            raise FileNotFoundError(f"no training checkpoint in {self.directory}")
+        meta = self.read_meta(step)
+        for k, v in (expect or {}).items():
+            check_fingerprint(self.directory, meta.get(k), v, f"a training checkpoint ({k})")
+        try:
+            out = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_to_tree(template))))
+            state = _from_tree(template, out["state"])
+        except Exception as err:
+            raise ValueError(f"training checkpoint {self.directory / str(step)} is corrupt or incomplete "
+                             f"({_short(err)}); delete the folder or rerun with --fresh") from None
+        return state, meta
 
 
-def save_model(path, model: OccamModel, extra: dict | None = None) -> Path:
-    """Write ``model`` to the folder ``path`` (overwriting)."""
+def save_model(path, model: OccamModel, extra: dict | None = None, fingerprint: str | None = None) -> Path:
+    """Write ``model`` to the folder ``path`` (overwriting); ``fingerprint`` = hash of what made it."""
     path = Path(path).absolute()
     path.mkdir(parents=True, exist_ok=True)
     with ocp.StandardCheckpointer() as ckptr:
         ckptr.save(path / "arrays", _to_tree(model), force=True)
-    info = dict(format=_FORMAT, config=dataclasses.asdict(model.config), extra=extra or {})
+    info = dict(format=_FORMAT, config=dataclasses.asdict(model.config), fingerprint=fingerprint, extra=extra or {})
     (path / "model.json").write_text(json.dumps(info, indent=1))
     return path
 
@@ -81,25 +139,42 @@ def _template(config: ModelConfig) -> OccamModel:
     return init_model(config, scalers, jax.random.PRNGKey(0))
 
 
-def load_model(path) -> OccamModel:
-    """Load a model saved by :func:`save_model`; clear errors when missing or corrupt."""
+def model_info(path) -> dict:
+    """The ``model.json`` of a saved model: format, config, fingerprint (None if not recorded), extra."""
     path = Path(path).absolute()
     meta = path / "model.json"
     if not meta.exists():
         raise FileNotFoundError(f"no OCCAM model at {path} (missing model.json); train one with `make train`")
     try:
         info = json.loads(meta.read_text())
-        if info.get("format") != _FORMAT:
-            raise ValueError(f"unknown format {info.get('format')!r}")
+        if not isinstance(info, dict) or info.get("format") != _FORMAT:
+            raise ValueError(f"unknown format {info.get('format') if isinstance(info, dict) else info!r}")
+        info.setdefault("fingerprint", None)
         cfg = info["config"]
-        config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+        info["config"] = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
     except (ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"model checkpoint {path} has a corrupt model.json: {err}") from err
-    template = _template(config)
+        raise ValueError(f"model checkpoint {path} has a corrupt model.json: {err}") from None
+    return info
+
+
+def model_fingerprint(path) -> str | None:
+    """The fingerprint recorded by :func:`save_model` (None for a model saved without one)."""
+    return model_info(path)["fingerprint"]
+
+
+def load_model(path, fingerprint: str | None = None) -> OccamModel:
+    """Load a model saved by :func:`save_model`; clear errors when missing or corrupt.
+
+    With ``fingerprint`` given, a model recorded with another one raises :class:`StaleOutputError`.
+    """
+    path = Path(path).absolute()
+    info = model_info(path)
+    if fingerprint is not None:
+        check_fingerprint(path, info["fingerprint"], fingerprint, "a model")
+    template = _template(info["config"])
     try:
         with ocp.StandardCheckpointer() as ckptr:
             tree = ckptr.restore(path / "arrays", _to_tree(template))
     except Exception as err:
-        raise ValueError(f"model checkpoint {path} is corrupt or incomplete: {err}") from err
+        raise ValueError(f"model checkpoint {path} is corrupt or incomplete: {_short(err)}") from None
     return _from_tree(template, tree)
-

@@ -2,7 +2,7 @@
 
 Paper numbers: network sizes and epochs (supp. Table 2), dataset size N=1500 x B=64 (supp.
 section 3), parameter ranges (Tables 5-9, in ``sims/``), 20 out-of-distribution test vectors
-and 10 seeds for the benchmarks (facts file section 3.9).  Everything else is our choice and
+and 10 seeds for the benchmarks (the authors' evaluation code).  Everything else is our choice and
 says why.
 """
 from __future__ import annotations
@@ -31,11 +31,13 @@ class ExperimentConfig:
     # evaluation
     n_test: int = 20
     test_seed: int = 1234  # fixed: every method sees the same test set
+    test_set: str = "ood"  # the system's evaluation set (System.test_set): "ood", "in_distribution", ...
+    train_seeds: tuple[int, ...] = (0,)  # one model per training seed, trained in one vmapped program
     seeds: tuple[int, ...] = tuple(range(10))
     n_trials: int = 20
     last_k: int = 5  # Table 10: "average value over the last 5 trials"
     search: SearchConfig = SearchConfig()
-    n_replay: int = 0  # facts file hint: num_replay_steps = 0
+    n_replay: int = 0  # the authors' default: no replay steps
     warm_start: bool = False  # OCCAM runs the nominal gains at trial 0, then searches (as adapt_gains users do)
     # robot reports
     x_per_trial: float = 1.0  # x-axis unit of one trial in the reward curves
@@ -117,7 +119,7 @@ CONFIGS = {
         train=TrainConfig(phase1_epochs=50, phase2_epochs=40, phase1_lr=1e-3, phase2_lr=1e-3, tasks_per_step=8),
         n_test=16,  # 15 out-of-distribution vectors + a Hummingbird-class vehicle, x 3 test ellipses
         seeds=(0, 1, 2, 3, 4),
-        n_trials=20,  # as the real-Crazyflie runs (facts file 3.2)
+        n_trials=20,  # as the real-Crazyflie runs of the paper
         # chosen on validation (results/quadrotor/sensitivity.md): constant mild risk aversion, no
         # survival term, and the nominal gains at trial 0 (validation 0.963 vs 0.761 without them)
         search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=0.0),

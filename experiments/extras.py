@@ -17,21 +17,19 @@ import numpy as np
 from experiments import report
 from occam_jax.evaluate import evaluate
 
-CRAZYFLIE = (0.03, 1.43e-5, 1.43e-5, 2.89e-5, 2.3e-8)
-
-
-def run(name: str, cfg, root: Path, system, methods: dict, scalers, progress: bool = True) -> None:
+def run(name: str, cfg, root: Path, system, methods: dict, progress: bool = True) -> None:
+    """``methods``: name -> (adapter, the system it runs on)."""
     if name not in EXTRAS:
         raise ValueError(f"unknown extra experiment {name!r}; known: {sorted(EXTRAS)}")
-    EXTRAS[name](cfg, root, system, methods, scalers, progress)
+    EXTRAS[name](cfg, root, system, methods, progress)
 
 
-def mass_drop(cfg, root: Path, system, methods: dict, scalers, progress: bool = True,
+def mass_drop(cfg, root: Path, system, methods: dict, progress: bool = True,
               n_trials: int = 10, added: float = 0.005) -> None:
-    from sims.quadrotor import fixed_test_tasks
+    from sims.quadrotor.params import NOMINAL
 
-    task = jax.tree.map(lambda x: np.asarray(x)[:1], fixed_test_tasks())
-    base = np.asarray(CRAZYFLIE, np.float32)
+    task = jax.tree.map(lambda x: np.asarray(x)[:1], system.test_tasks())
+    base = np.asarray(NOMINAL, np.float32)
     heavy = base.copy()
     heavy[0] += added
     half = n_trials // 2
@@ -46,7 +44,7 @@ def mass_drop(cfg, root: Path, system, methods: dict, scalers, progress: bool = 
     for ax, (label, (start, schedule)) in zip(axes, scenarios.items()):
         for name in ("Nominal", "L1-adaptive", "OCCAM"):
             adapter, method_system = methods[name]
-            ep = evaluate(method_system, adapter, scalers, start[None], task, list(cfg.seeds[:3]), n_trials,
+            ep = evaluate(method_system, adapter, start[None], task, list(cfg.seeds[:3]), n_trials,
                           progress=progress, desc=f"mass drop: {name}", param_schedules=schedule[None])
             ok = ep.alive & ~ep.crashed
             err = np.where(ok, ep.metrics[..., 0], np.nan)[0]  # (S, T)
@@ -73,20 +71,18 @@ GRIP_PER_LAP = (500.0, 480.0, 440.0, 380.0, 320.0, 280.0, 500.0, 500.0)
 
 
 def _car_tracks(system, n: int):
-    from sims.racecar import TEST_TRACK_SEEDS
-
-    return system.tasks(list(TEST_TRACK_SEEDS[:n]))
+    return jax.tree.map(lambda x: x[:n], system.test_tasks())
 
 
-def friction_sweep(cfg, root: Path, system, methods: dict, scalers, progress: bool = True) -> None:
-    from experiments.testsets import cross
+def friction_sweep(cfg, root: Path, system, methods: dict, progress: bool = True) -> None:
+    from occam_jax.system import cross
     from sims.racecar import NOMINAL_PARAMS
 
     base = np.asarray(NOMINAL_PARAMS, np.float32)
     params = np.stack([np.concatenate([base[:2], [mu]]).astype(np.float32) for mu in SWEPT_FRICTION])
     p, tasks = cross(params, _car_tracks(system, 3))
     adapter, method_system = methods["OCCAM"]
-    ep = evaluate(method_system, adapter, scalers, p, tasks, list(cfg.seeds), cfg.n_trials, progress=progress,
+    ep = evaluate(method_system, adapter, p, tasks, list(cfg.seeds), cfg.n_trials, progress=progress,
                   desc="friction sweep")
     final = ep.gains[:, :, -1, :].reshape(len(SWEPT_FRICTION), -1, system.n_gains)  # (F, tracks*seeds, G)
     ok = (~ep.crashed.any(-1)).reshape(len(SWEPT_FRICTION), -1)
@@ -108,7 +104,7 @@ def friction_sweep(cfg, root: Path, system, methods: dict, scalers, progress: bo
     print(report.write_table(rows, root / "friction_sweep", "race car: final adapted gains vs friction (supp. Fig. 5)"))
 
 
-def drifting_grip(cfg, root: Path, system, methods: dict, scalers, progress: bool = True,
+def drifting_grip(cfg, root: Path, system, methods: dict, progress: bool = True,
                   segments_per_lap: int = 4) -> None:
     from sims.racecar import NOMINAL_PARAMS
 
@@ -122,7 +118,7 @@ def drifting_grip(cfg, root: Path, system, methods: dict, scalers, progress: boo
     rows = []
     for name in ("OCCAM", "OCCAM (context-only)", "Nominal"):
         adapter, method_system = methods[name]
-        ep = evaluate(method_system, adapter, scalers, start[None].astype(np.float32), tasks, list(cfg.seeds),
+        ep = evaluate(method_system, adapter, start[None].astype(np.float32), tasks, list(cfg.seeds),
                       n_trials, progress=progress, desc=f"drifting grip: {name}",
                       param_schedules=schedule[None].astype(np.float32))
         r = report.trial_rewards(ep)[0]  # (S, T)

@@ -34,20 +34,38 @@ def write_table(rows: list[dict], path_stem: Path, title: str = "") -> str:
     return md
 
 
+def pool(eps) -> "Episode":
+    """Episodes of several training seeds (each (R, S, ...)) as one, runs concatenated: (K*R, S, ...)."""
+    eps = eps if isinstance(eps, list) else [eps]
+    return type(eps[0])(*(np.concatenate(xs) for xs in zip(*eps)))
+
+
+def spread(values_per_seed: list[np.ndarray]) -> str:
+    """Between-training-seed spread: mean ± std of the per-seed means ('-' for one seed)."""
+    means = np.asarray([np.mean(v) for v in values_per_seed])
+    return f"{means.mean():.3g} ± {means.std():.3g}" if len(means) > 1 else "-"
+
+
 def benchmark_rows(system: str, results: dict, last_k: int) -> list[dict]:
-    """Table-10 rows: raw f averaged over the last ``last_k`` trials, mean ± std over runs x seeds."""
+    """Table-10 rows: raw f averaged over the last ``last_k`` trials; mean ± std over all runs x seeds x
+    training seeds, and the spread between training seeds.  ``results``: name -> list of Episodes."""
     scale = BENCH_SCALE.get(system, 1.0)
     paper = PAPER_TABLE10.get(system, {})
     unit = " (x 1e-4)" if scale != 1.0 else ""
     rows = []
-    for name, ep in results.items():
-        final = ep.metrics[..., -last_k:, 0].mean(-1) * scale  # (R, S)
+    for name, eps in results.items():
+        eps = eps if isinstance(eps, list) else [eps]
+        finals = [ep.metrics[..., -last_k:, 0].mean(-1) * scale for ep in eps]  # each (R, S)
+        final = np.concatenate([f.reshape(-1) for f in finals])
+        best = np.concatenate([(ep.metrics[..., 0].min(-1) * scale).reshape(-1) for ep in eps])
         rows.append({
             "method": name,
             f"ours: last-{last_k} value{unit}": f"{final.mean():.3g} ± {final.std():.3g}",
+            "between training seeds": spread(finals),
             f"paper{unit}": paper.get(name, "-"),
-            "best found (mean)": f"{(ep.metrics[..., 0].min(-1) * scale).mean():.3g}",
+            "best found (mean)": f"{best.mean():.3g}",
             "runs": int(final.size),
+            "training seeds": len(eps),
         })
     return rows
 
@@ -105,24 +123,36 @@ def trial_rewards(ep):
 
 
 def robot_rows(results: dict, last_k: int) -> list[dict]:
-    """Final reward (mean of the last ``last_k`` trials) and crash %, over launched runs."""
+    """Final reward (mean of the last ``last_k`` trials, crash = 0) and crash %, over launched runs;
+    mean ± std over all runs, and the spread between training seeds.  ``results``: name -> list of Episodes."""
     rows = []
-    for name, ep in results.items():
-        launched = ep.launched.reshape(-1)
-        r = trial_rewards(ep).reshape(launched.size, -1)[launched]
-        crashed = ep.crashed.reshape(launched.size, -1)[launched].any(-1)
-        final = r[:, -last_k:].mean(-1)
-        survivors = ep.reward.reshape(launched.size, -1)[launched][~crashed][:, -last_k:].mean(-1)
+    for name, eps in results.items():
+        eps = eps if isinstance(eps, list) else [eps]
+        per_seed = [_robot_finals(ep, last_k) for ep in eps]
+        final = np.concatenate([f for f, _, _ in per_seed])
+        crashed = np.concatenate([c for _, c, _ in per_seed])
+        survivors = np.concatenate([s for _, _, s in per_seed])
         rows.append({
             "method": name,
             f"final reward (last {last_k}, crash = 0)": f"{final.mean():.3f} ± {final.std():.3f}",
+            "between training seeds": spread([f for f, _, _ in per_seed]),
             "final reward (runs without crash)": f"{survivors.mean():.3f} ± {survivors.std():.3f}"
             if survivors.size else "-",
             "crash %": f"{100 * crashed.mean():.1f}",
-            "launched runs": int(launched.sum()),
-            "launch failures": int((~launched).sum()),
+            "crash % between seeds": spread([100 * c for _, c, _ in per_seed]),
+            "launched runs": int(crashed.size),
+            "launch failures": int(sum((~ep.launched).sum() for ep in eps)),
         })
     return rows
+
+
+def _robot_finals(ep, last_k: int):
+    """(final rewards, crashed flags, survivors' final rewards) over the launched runs of one Episode."""
+    launched = ep.launched.reshape(-1)
+    r = trial_rewards(ep).reshape(launched.size, -1)[launched]
+    crashed = ep.crashed.reshape(launched.size, -1)[launched].any(-1)
+    survivors = ep.reward.reshape(launched.size, -1)[launched][~crashed][:, -last_k:].mean(-1)
+    return r[:, -last_k:].mean(-1), crashed, survivors
 
 
 def _plt():

@@ -1,15 +1,20 @@
-"""The pipeline: ``python -m experiments.run {dataset,train,eval,all} --system NAME``.
+"""The pipeline: ``python -m experiments.run {dataset,train,train-nll,eval,all,normaliser} --system NAME``.
 
-Everything goes under ``results/<system>/``: ``dataset/`` (resumable chunks + dataset.npz),
-``train_ckpt/`` (orbax, resumable), ``model/`` (OCCAM), ``model_phase1/`` (for no-meta),
-``model_nll/`` (the ALPaCA-loss variant), ``eval/<method>.npz`` (one file per finished method, so
-an interrupted evaluation resumes), ``table.md``/``table.csv``, ``search.md``/``search.csv``,
-``loss_comparison.md`` and the PNG figures.
+Everything goes under ``<results>/<system>/``: ``dataset/`` (resumable chunks + dataset.npz),
+``train/`` (orbax training checkpoints, resumable), ``models/seed_<k>/{model,model_phase1}`` (one
+trained model per training seed; ``model_nll`` for the ALPaCA-loss variant), ``eval/<method>/``
+(one file per finished method and training seed, so an interrupted evaluation resumes),
+``table.md``/``table.csv``, ``search.md``/``search.csv`` and the PNG figures.
+
+Every stage's output records a fingerprint of what made it.  A dataset or a training checkpoint
+made from other inputs is never resumed silently: the stage stops with one line naming the
+folder and the fix (``--fresh``).  Evaluation files of another model or setting are recomputed.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import re
 import shutil
@@ -18,21 +23,23 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from experiments import extras, report, testsets
+from experiments import extras, report
 from experiments.configs import ExperimentConfig, get_config
-from occam_jax import checkpoint, dataset
-from occam_jax.adapters import NominalAdapter, OccamAdapter
+from occam_jax import adapters, checkpoint, dataset
 from occam_jax.evaluate import Episode, evaluate
-from occam_jax.model import ModelConfig, fit_scalers, init_model, reset_priors
-from occam_jax.train import fit, n_validation_tasks, prepare, split_tasks
-from sims import get_system
+from occam_jax.model import ModelConfig
+from sims import SYSTEMS, get_system
 
 
 def system_of(cfg: ExperimentConfig):
     return get_system(cfg.system, **dict(cfg.system_options))
+
+
+def fingerprint(*parts) -> str:
+    """A short hash of ``parts`` (configs, upstream fingerprints, ...)."""
+    return hashlib.sha256(json.dumps([repr(p) for p in parts]).encode()).hexdigest()[:16]
 
 
 # ---------------------------------------------------------------------------------------
@@ -47,35 +54,47 @@ def stage_dataset(cfg: ExperimentConfig, root: Path, progress: bool = True) -> P
     return path
 
 
-def stage_train(cfg: ExperimentConfig, root: Path, progress: bool = True, phase2_loss: str | None = None) -> Path:
-    """Train OCCAM (or, with ``phase2_loss='nll'``, the ALPaCA-loss variant) from the dataset."""
+def model_dir(root: Path, seed: int, kind: str = "model") -> Path:
+    return root / "models" / f"seed_{seed}" / kind
+
+
+def train_fingerprint(cfg: ExperimentConfig, root: Path, phase2_loss: str) -> str:
+    return fingerprint(dataset.fingerprint(root / "dataset"), cfg.train, cfg.model_sizes(), phase2_loss)
+
+
+def stage_train(cfg: ExperimentConfig, root: Path, progress: bool = True, phase2_loss: str | None = None) -> list:
+    """Train OCCAM for every training seed of ``cfg`` in one seed-vmapped program (or, with
+    ``phase2_loss='nll'``, the ALPaCA-loss variant)."""
+    from occam_jax.train import fit_seeds
+
     system = system_of(cfg)
     data = dataset.load(root / "dataset", system)
     tcfg = cfg.train if phase2_loss is None else dataclasses.replace(cfg.train, phase2_loss=phase2_loss)
-    n_train = data["valid"].shape[0] - n_validation_tasks(data["valid"].shape[0], tcfg.val_fraction)
-    fit_on = {k: v[:n_train][data["valid"][:n_train]] for k, v in data.items() if k in ("metrics", "history", "task")}
-    scalers = fit_scalers(system, system.invert(jnp.asarray(fit_on["metrics"])), fit_on["history"], fit_on["task"])
     suffix = "" if tcfg.phase2_loss == "mse" else f"_{tcfg.phase2_loss}"
-    model = init_model(ModelConfig.for_system(system, **cfg.model_sizes()), scalers, jax.random.PRNGKey(tcfg.seed))
-    train, val = split_tasks(prepare(system, data, scalers), tcfg.val_fraction)
+    mcfg = ModelConfig.for_system(system, **cfg.model_sizes())
+    fp = train_fingerprint(cfg, root, tcfg.phase2_loss)
     t0 = time.time()
-    final, phase1, log = fit(model, train, val, tcfg, ckpt_dir=root / f"train_ckpt{suffix}", progress=progress)
-    extra = dict(system=system.name, train=dataclasses.asdict(tcfg), log=log)
-    out = checkpoint.save_model(root / f"model{suffix}", final, extra)
-    if suffix == "":
-        checkpoint.save_model(root / "model_phase1", phase1, extra)
-    (root / f"train_log{suffix}.json").write_text(json.dumps(log, indent=1))
-    report.plot_training(log, root / f"training{suffix}.png", f"{system.name}: meta-training ({tcfg.phase2_loss})")
-    last = log[-1]
-    print(f"[train] {system.name} ({tcfg.phase2_loss}): {time.time() - t0:.1f} s, val filter MSE "
-          f"{last['filter_mse']:.4f}, unseen {last['filter_unseen_mse']:.4f} -> {out}")
-    return out
+    trained = fit_seeds(system, mcfg, tcfg, data, list(cfg.train_seeds), root / f"train{suffix}", fp,
+                        progress=progress)
+    outs = []
+    for seed, (final, phase1, log) in zip(cfg.train_seeds, trained):
+        extra = dict(system=system.name, train=dataclasses.asdict(tcfg), seed=seed, log=log)
+        outs.append(checkpoint.save_model(model_dir(root, seed, f"model{suffix}"), final, extra, fingerprint=fp))
+        if suffix == "":
+            checkpoint.save_model(model_dir(root, seed, "model_phase1"), phase1, extra, fingerprint=fp)
+        report.plot_training(log, model_dir(root, seed, f"training{suffix}.png"),
+                             f"{system.name}: meta-training ({tcfg.phase2_loss}), seed {seed}")
+        last = log[-1]
+        print(f"[train] {system.name} ({tcfg.phase2_loss}) seed {seed}: val filter MSE {last['filter_mse']:.4f}, "
+              f"unseen {last['filter_unseen_mse']:.4f} -> {outs[-1]}")
+    print(f"[train] {len(outs)} seed(s) in {time.time() - t0:.1f} s")
+    return outs
 
 
 # ---------------------------------------------------------------------------------------
-def test_set(cfg: ExperimentConfig, system):
-    """Out-of-distribution parameters (every dimension outside the training box) and tasks."""
-    return testsets.build(cfg, system)
+def test_set(cfg: ExperimentConfig, system, name: str | None = None):
+    """The evaluation set ``name`` (default the config's) of ``system``: (params (R, P), tasks)."""
+    return system.test_set(name or cfg.test_set, jax.random.PRNGKey(cfg.test_seed), cfg.n_test)
 
 
 def refine_search(cfg: ExperimentConfig):
@@ -90,155 +109,231 @@ def refine_search(cfg: ExperimentConfig):
                                refine_steps=steps)
 
 
-def methods(cfg: ExperimentConfig, root: Path, system) -> dict:
-    """name -> (adapter, system it runs on), for every method whose model exists."""
-    model = checkpoint.load_model(root / "model")
-    phase1 = checkpoint.load_model(root / "model_phase1")
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """One row of the tables: an adapter per training seed (one for fixed-gain baselines), the
+    system it runs on, and the fingerprint of what defines it."""
 
-    def occam(m, search=cfg.search, **kw):
-        return OccamAdapter(m, search, n_replay=cfg.n_replay, replay_size=32 if cfg.n_replay else 0,
-                            first_gains=first_gains(cfg, system), **kw), system
+    adapters: tuple
+    system: object
+    fingerprints: tuple
+
+
+def methods(cfg: ExperimentConfig, root: Path, system) -> dict[str, Method]:
+    """name -> Method, for every method whose trained models exist."""
+    warm = adapters.nominal(system).gains_unit if cfg.warm_start else None
+    opts = dict(n_replay=cfg.n_replay, first_gains=warm)
+
+    def learned(factory, kind="model", search=cfg.search, **kw):
+        ads, fps = [], []
+        for seed in cfg.train_seeds:
+            m = checkpoint.load_model(model_dir(root, seed, kind))
+            ads.append(factory(m, search, **opts, **kw))
+            fps.append(fingerprint(checkpoint.model_fingerprint(model_dir(root, seed, kind)), factory.__name__, search,
+                                   cfg.n_replay, cfg.warm_start, kw))
+        return Method(tuple(ads), system, tuple(fps))
 
     out = {
-        "OCCAM": occam(model),
-        "OCCAM (no-meta)": occam(reset_priors(phase1)),
-        "OCCAM (context-only)": occam(model, adapt=False),
-        "OCCAM + refine": occam(model, search=refine_search(cfg)),
+        "OCCAM": learned(adapters.occam),
+        "OCCAM (no-meta)": learned(adapters.no_meta, "model_phase1"),
+        "OCCAM (context-only)": learned(adapters.context_only),
+        "OCCAM + refine": learned(adapters.occam, search=refine_search(cfg)),
     }
-    if (root / "model_nll" / "model.json").exists():
-        out["OCCAM (NLL loss)"] = occam(checkpoint.load_model(root / "model_nll"))
-    if is_robot(system):  # the fixed-gain baselines
-        nominal = NominalAdapter(nominal_unit(system))
-        out["Nominal"] = (nominal, system)
-        if system.name == "quadrotor":  # L1-adaptive = nominal gains on the L1-augmented controller
-            out["L1-adaptive"] = (nominal, get_system(cfg.system, **{**dict(cfg.system_options), "controller": "l1"}))
+    if (model_dir(root, cfg.train_seeds[0], "model_nll") / "model.json").exists():
+        out["OCCAM (NLL loss)"] = learned(adapters.occam, "model_nll")
+    if system.is_robot:  # the fixed-gain baselines: nominal gains, on the system and on its controller variants
+        for name, variant in {"Nominal": system, **system.baseline_variants()}.items():
+            out[name] = Method((adapters.nominal(variant),), variant, (fingerprint(name, variant),))
     return out
 
 
-def nominal_unit(system):
-    """The system's nominal gains in the normalised box, (G,)."""
-    return system.gains.normalise(jnp.asarray(system.nominal_gains, jnp.float32))
-
-
-def first_gains(cfg: ExperimentConfig, system):
-    """The normalised nominal gains if the config warm-starts OCCAM with them at trial 0, else None."""
-    return nominal_unit(system) if cfg.warm_start else None
-
-
-def is_robot(system) -> bool:
-    return system.name not in ("branin", "hartmann")
+def method_names(cfg: ExperimentConfig, system) -> list[str]:
+    names = ["OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM + refine", "OCCAM (NLL loss)"]
+    if system.is_robot:
+        names += ["Nominal", *system.baseline_variants()]
+    return names
 
 
 def slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
 
 
-def save_episode(path: Path, ep: Episode) -> None:
+def save_episode(path: Path, ep: Episode, fp: str) -> None:
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **ep._asdict())
+    np.savez(tmp, fingerprint=np.asarray(fp), **ep._asdict())
     tmp.replace(path)
 
 
-def load_episode(path: Path) -> Episode:
-    with np.load(path) as f:
-        return Episode(**{k: f[k] for k in Episode._fields})
+def load_episode(path: Path, fp: str) -> Episode | None:
+    """The saved episode at ``path`` if it was made with fingerprint ``fp``, else None."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as f:
+            if "fingerprint" not in f or str(f["fingerprint"]) != fp:
+                return None
+            return Episode(**{k: f[k] for k in Episode._fields})
+    except (OSError, ValueError, KeyError):  # a corrupt or old-format file: recompute it
+        return None
+
+
+def evaluate_method(cfg: ExperimentConfig, root: Path, name: str, method: Method, params, tasks, test_fp: str,
+                    progress: bool) -> list[Episode]:
+    """One Episode per training seed (one for fixed-gain methods), each cached under eval/<method>/."""
+    out_dir = root / "eval" / slug(name)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    eps = []
+    for k, (adapter, fp) in enumerate(zip(method.adapters, method.fingerprints)):
+        fp = fingerprint(fp, test_fp)
+        path = out_dir / f"seed_{cfg.train_seeds[k]}.npz"
+        ep = load_episode(path, fp)
+        if ep is None:
+            t0 = time.time()
+            ep = evaluate(method.system, adapter, params, tasks, list(cfg.seeds), cfg.n_trials, progress=progress,
+                          desc=f"{name} [{k + 1}/{len(method.adapters)}]")
+            save_episode(path, ep, fp)
+            print(f"[eval] {name}, training seed {cfg.train_seeds[k]}: {params.shape[0]} x {len(cfg.seeds)} runs x "
+                  f"{cfg.n_trials} trials, {time.time() - t0:.1f} s")
+        eps.append(ep)
+    return eps
 
 
 def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: list[str] | None = None) -> dict:
     system = system_of(cfg)
-    model = checkpoint.load_model(root / "model")
+    valid = method_names(cfg, system)
+    unknown = [n for n in only or () if n not in valid]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown} for --only; valid names: {', '.join(repr(v) for v in valid)}")
     params, tasks = test_set(cfg, system)
-    out_dir = root / "eval"
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "test_params.json").write_text(json.dumps(dict(names=system.params.names, params=params.tolist())))
+    test_fp = fingerprint(system, cfg.test_set, cfg.test_seed, cfg.n_test, cfg.seeds, cfg.n_trials)
+    (root / "eval").mkdir(parents=True, exist_ok=True)
+    (root / "eval" / "test_params.json").write_text(json.dumps(dict(names=system.params.names,
+                                                                    params=params.tolist())))
+    all_methods = methods(cfg, root, system)
     results = {}
-    for name, (adapter, method_system) in methods(cfg, root, system).items():
+    for name, method in all_methods.items():
         if only and name not in only:
             continue
-        path = out_dir / f"{slug(name)}.npz"
-        if path.exists():
-            results[name] = load_episode(path)
-            continue
-        t0 = time.time()
-        ep = evaluate(method_system, adapter, model.scalers, params, tasks, list(cfg.seeds), cfg.n_trials,
-                      progress=progress, desc=name)
-        save_episode(path, ep)
-        results[name] = ep
-        print(f"[eval] {name}: {params.shape[0]} x {len(cfg.seeds)} runs x {cfg.n_trials} trials, "
-              f"{time.time() - t0:.1f} s")
-    if is_robot(system):
-        write_robot_reports(cfg, root, system, results, params)
+        results[name] = evaluate_method(cfg, root, name, method, params, tasks, test_fp, progress)
+    title = f"{system.name}: {cfg.test_set} test set, {len(cfg.seeds)} seeds x {len(cfg.train_seeds)} training seeds"
+    if system.is_robot:
+        write_robot_reports(cfg, root, system, results, params, title)
         for extra in cfg.extras if not only else ():
-            extras.run(extra, cfg, root, system, methods(cfg, root, system), model.scalers, progress)
+            extras.run(extra, cfg, root, system, {k: (v.adapters[0], v.system) for k, v in all_methods.items()},
+                       progress)
     else:
-        write_reports(cfg, root, system, results)
+        write_reports(cfg, root, system, results, title)
     return results
 
 
-def write_robot_reports(cfg: ExperimentConfig, root: Path, system, results: dict, params) -> None:
+def write_robot_reports(cfg: ExperimentConfig, root: Path, system, results: dict, params, title: str) -> None:
     main = {k: v for k, v in results.items() if k != "OCCAM + refine"}
-    md = report.write_table(report.robot_rows(main, cfg.last_k), root / "table",
-                            f"{system.name}: out-of-distribution test set, {len(cfg.seeds)} seeds")
+    md = report.write_table(report.robot_rows(main, cfg.last_k), root / "table", title)
     if "OCCAM" in results and "OCCAM + refine" in results:
         report.write_table(report.robot_rows({k: results[k] for k in ("OCCAM", "OCCAM + refine")}, cfg.last_k),
                            root / "search", f"{system.name}: random search vs + gradient refinement (equal budget)")
-    report.plot_reward_curve(main, root / "reward_curve.png", cfg.x_per_trial, cfg.x_label,
-                             f"{system.name}: reward minus Nominal (out of distribution)")
-    report.plot_raw_metrics(main, system.metric_names, root / "raw_metrics.png", cfg.x_per_trial, cfg.x_label,
+    pooled = {k: report.pool(v) for k, v in main.items()}
+    report.plot_reward_curve(pooled, root / "reward_curve.png", cfg.x_per_trial, cfg.x_label,
+                             f"{system.name}: reward minus Nominal ({cfg.test_set})")
+    report.plot_raw_metrics(pooled, system.metric_names, root / "raw_metrics.png", cfg.x_per_trial, cfg.x_label,
                             f"{system.name}: raw metrics of runs not crashed")
     name = system.params.names[cfg.embed_param]
     if "OCCAM" in results:
-        report.plot_weight_embedding(results["OCCAM"], params, cfg.embed_param, name, root / "weight_embedding.png",
+        report.plot_weight_embedding(results["OCCAM"][0], params, cfg.embed_param, name, root / "weight_embedding.png",
                                      f"{system.name}: adapted basis weights (PCA), coloured by {name}")
     print(md)
 
 
-def write_reports(cfg: ExperimentConfig, root: Path, system, results: dict) -> None:
-    main = [m for m in ("OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)") if m in results]
-    md = report.write_table(report.benchmark_rows(system.name, {m: results[m] for m in main}, cfg.last_k),
-                            root / "table", f"{system.name}: supp. Table 10 rows")
+def write_reports(cfg: ExperimentConfig, root: Path, system, results: dict, title: str) -> None:
+    main = {m: results[m] for m in ("OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)") if m in results}
+    md = report.write_table(report.benchmark_rows(system.name, main, cfg.last_k), root / "table",
+                            f"{title} (supp. Table 10 rows)")
     search_rows = report.benchmark_rows(system.name, {m: results[m] for m in ("OCCAM", "OCCAM + refine")
                                                       if m in results}, cfg.last_k)
-    report.write_table(search_rows, root / "search", f"{system.name}: random search vs + gradient refinement "
-                                                      "(equal model-evaluation budget)")
+    if search_rows:
+        report.write_table(search_rows, root / "search", f"{system.name}: random search vs + gradient refinement "
+                                                          "(equal model-evaluation budget)")
     if "OCCAM (NLL loss)" in results:
         report.write_table(report.benchmark_rows(system.name, {m: results[m] for m in ("OCCAM", "OCCAM (NLL loss)")},
                                                  cfg.last_k), root / "loss_comparison",
                            f"{system.name}: phase-2 loss, filter-then-predict MSE vs ALPaCA NLL")
-    report.plot_best_so_far(system.name, results, root / "best_per_trial.png")
+    report.plot_best_so_far(system.name, {k: report.pool(v) for k, v in results.items()}, root / "best_per_trial.png")
     print(md)
 
 
+def stage_normaliser(cfg: ExperimentConfig) -> None:
+    """Regenerate the system's fixed reporting normaliser in sims/normalisers.json."""
+    from occam_jax.normaliser import RECIPE, reference_statistics
+    from sims import NORMALISERS, reporting_normalisers
+
+    system = dataclasses.replace(system_of(cfg), normaliser=None)
+    stats = reference_statistics(system)
+    table = dict(reporting_normalisers())
+    table[cfg.system] = dict(metrics=list(system.metric_names), mean=list(stats.mean), std=list(stats.std),
+                             recipe=RECIPE)
+    NORMALISERS.write_text(json.dumps(table, indent=1) + "\n")
+    print(f"[normaliser] {cfg.system}: mean {stats.mean}, std {stats.std} -> {NORMALISERS}")
+
+
 # ---------------------------------------------------------------------------------------
-def main(argv=None) -> int:
+STAGES = {
+    "dataset": "generate (or resume) the meta-training dataset",
+    "train": "meta-train OCCAM for every training seed in one program (resumable)",
+    "train-nll": "meta-train the ALPaCA-NLL phase-2 variant",
+    "eval": "evaluate every method on the config's test set; tables and figures",
+    "all": "dataset, train and eval",
+    "normaliser": "regenerate the system's fixed reporting normaliser (sims/normalisers.json)",
+}
+
+
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("stage", choices=["dataset", "train", "train-nll", "eval", "all"])
-    ap.add_argument("--system", default="branin")
-    ap.add_argument("--results", default="results", help="results root folder (default: results)")
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, for a quick check")
-    ap.add_argument("--no-progress", action="store_true")
-    ap.add_argument("--fresh", action="store_true", help="delete this system's results first")
-    ap.add_argument("--n-tasks", type=int, default=None,
-                    help="dataset size in tasks instead of the config's (e.g. 1500, the paper's, for the "
-                         "quadruped); results go to <results>/<system>_<N>tasks/")
-    ap.add_argument("--only", default=None, help="eval: comma-separated method names to run (default: all)")
-    args = ap.parse_args(argv)
+    sub = ap.add_subparsers(dest="stage", required=True, metavar="STAGE")
+    for stage, help_ in STAGES.items():
+        p = sub.add_parser(stage, help=help_, description=help_)
+        p.add_argument("--system", default="branin", choices=sorted(SYSTEMS), metavar="SYSTEM",
+                       help=f"one of {', '.join(sorted(SYSTEMS))} (default branin)")
+        p.add_argument("--results", default="results", help="results root folder (default: results)")
+        p.add_argument("--smoke", action="store_true", help="tiny sizes, for a quick check")
+        p.add_argument("--no-progress", action="store_true")
+        p.add_argument("--fresh", action="store_true", help="delete this system's results folder first")
+        p.add_argument("--n-tasks", type=int, default=None,
+                       help="dataset size in tasks instead of the config's; results go to <results>/<system>_<N>tasks/")
+        p.add_argument("--seeds", type=int, default=None, help="number of training seeds (default: the config's)")
+        if stage in ("eval", "all"):
+            p.add_argument("--only", default=None, help="comma-separated method names to evaluate (default: all)")
+            p.add_argument("--test-set", default=None, help="evaluation set by name (default: the config's, 'ood')")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     try:
         cfg = get_config(args.system, smoke=args.smoke)
         if args.n_tasks is not None:
             if args.n_tasks < 20:
                 raise ValueError(f"--n-tasks must be >= 20 (training holds out 5% of the tasks), got {args.n_tasks}")
             cfg = cfg.scaled(n_tasks=args.n_tasks)
+        if args.seeds is not None:
+            if args.seeds < 1:
+                raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+            cfg = cfg.scaled(train_seeds=tuple(range(args.seeds)))
+        if getattr(args, "test_set", None):
+            cfg = cfg.scaled(test_set=args.test_set)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.stage == "normaliser":
+        stage_normaliser(cfg)
+        return 0
     root = Path(args.results) / (args.system if args.n_tasks is None else f"{args.system}_{args.n_tasks}tasks")
     if args.fresh and root.exists():
         shutil.rmtree(root)
     root.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
     stages = ["dataset", "train", "eval"] if args.stage == "all" else [args.stage]
+    only = args.only.split(",") if getattr(args, "only", None) else None
     try:
         for stage in stages:
             if stage == "dataset":
@@ -248,9 +343,11 @@ def main(argv=None) -> int:
             elif stage == "train-nll":
                 stage_train(cfg, root, progress, phase2_loss="nll")
             else:
-                stage_eval(cfg, root, progress, only=args.only.split(",") if args.only else None)
+                stage_eval(cfg, root, progress, only=only)
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
+        print(f"hint: results folder {root}; `python -m experiments.run all --system {args.system} --results "
+              f"{args.results}` makes every stage, `--fresh` starts it anew", file=sys.stderr)
         return 2
     return 0
 

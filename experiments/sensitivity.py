@@ -19,10 +19,9 @@ import numpy as np
 
 from experiments import report
 from experiments.configs import get_config
-from experiments.run import first_gains, is_robot, nominal_unit, system_of, test_set
-from occam_jax import checkpoint
-from occam_jax.adapters import NominalAdapter, OccamAdapter
-from occam_jax.evaluate import evaluate
+from experiments.run import model_dir, system_of, test_set
+from occam_jax import adapters, checkpoint
+from occam_jax.evaluate import compile_count, evaluate
 
 BETA0 = (0.0, 0.5, 1.0, 2.0)
 BETA_END = (0.0, -0.5, -1.0)
@@ -54,13 +53,14 @@ def main(argv=None) -> int:
         cfg = cfg.scaled(warm_start=True)
     root = Path(args.results) / args.system
     system = system_of(cfg)
-    model = checkpoint.load_model(root / "model")
-    n_val = 64 if is_robot(system) else cfg.n_test  # robots: one task per vector, so more vectors
+    model = checkpoint.load_model(model_dir(root, cfg.train_seeds[0]))
+    robot = system.is_robot
+    n_val = 64 if robot else cfg.n_test  # robots: one task per vector, so more vectors
     val_params = np.asarray(system.params.sample_train(jax.random.PRNGKey(999), (n_val,)))
     val_tasks = jax.vmap(system.sample_task)(jax.random.split(jax.random.PRNGKey(998), n_val))
     test_params, test_tasks = test_set(cfg, system)
     seeds = list(range(100, 100 + args.seeds))
-    robot = is_robot(system)
+    warm = adapters.nominal(system).gains_unit if cfg.warm_start else None
     scale = report.BENCH_SCALE.get(system.name, 1.0)
     schedules = ROBOT_SCHEDULES if robot else [(b0, b1) for b0 in BETA0 for b1 in BETA_END]
     if args.schedules:
@@ -72,11 +72,11 @@ def main(argv=None) -> int:
     for b0, b1, *rest in schedules:
         w_s = rest[0] if rest else cfg.search.survival_weight
         step = (b1 - b0) / max(cfg.n_trials - 1, 1)
-        adapter = OccamAdapter(model, dataclasses.replace(cfg.search, beta0=b0, beta_step=step, survival_weight=w_s),
-                               first_gains=first_gains(cfg, system))
+        adapter = adapters.occam(model, dataclasses.replace(cfg.search, beta0=b0, beta_step=step, survival_weight=w_s),
+                                 first_gains=warm)
         row = dict(beta0=b0, beta_last=b1, survival_weight=w_s)
         for name, (p, t) in sets.items():
-            ep = evaluate(system, adapter, model.scalers, p, t, seeds, cfg.n_trials, progress=False)
+            ep = evaluate(system, adapter, p, t, seeds, cfg.n_trials, progress=False)
             if robot:  # higher is better
                 row[f"{name} final reward"], mean = robot_score(ep, cfg.last_k)
                 row[f"_{name}"] = -mean
@@ -88,10 +88,10 @@ def main(argv=None) -> int:
         print(row)
     best = min(rows, key=lambda r: r["_validation"])
     if robot:  # the fixed nominal gains, for reference (not a candidate)
-        nominal = NominalAdapter(nominal_unit(system))
+        nominal = adapters.nominal(system)
         ref = dict(beta0="Nominal", beta_last="-", survival_weight="-")
         for name, (p, t) in sets.items():
-            ep = evaluate(system, nominal, model.scalers, p, t, seeds, cfg.n_trials, progress=False)
+            ep = evaluate(system, nominal, p, t, seeds, cfg.n_trials, progress=False)
             ref[f"{name} final reward"] = robot_score(ep, cfg.last_k)[0]
         ref["_validation"] = ref["_test"] = 0.0
         rows.append(ref)
@@ -102,6 +102,7 @@ def main(argv=None) -> int:
                             f"{system.name}: beta schedule (linear beta0 -> beta_last over {cfg.n_trials} trials) "
                             f"and survival weight, chosen on validation")
     print(md)
+    print(f"[sensitivity] {len(schedules)} settings x {len(sets)} sets: {compile_count()} compiled evaluation programs")
     return 0
 
 

@@ -5,9 +5,18 @@ context; a crash there is a *launch failure*), then for each trial: propose gain
 one segment reset-free, score the result, observe it.  A crash ends the run: later trials are
 still simulated for static shapes but marked ``alive=False`` and never observed.
 
-Shapes for ``T`` trials: gains (T, G) raw, metrics (T, M) raw, reward (T,) = r . y_scaled,
-predicted / predicted_std (T,), crashed / alive (T,) bool, weights (T, B) belief mean before the
-trial (zeros (T, 0) for adapters without a belief).
+Every adapter runs through the same :func:`run_episode` (``occam_jax.adapt_gains`` is the same
+observe/propose pair, called one interval at a time).  The reported reward uses the system's
+fixed reporting normaliser (:meth:`System.reward`), never a trained model's scalers, so the
+same gains on the same test set score the same in every run.
+
+Compilation: the batched episode is jitted once per (system, trial count, schedule or not) and
+cached; the adapter is a traced pytree argument, so every seed's model and every traced search
+setting re-use one program per adapter kind, and every chunk is padded to one size.
+
+Shapes for ``T`` trials: gains (T, G) raw, metrics (T, M) raw, reward (T,), predicted /
+predicted_std / p_survive (T,), fallback / crashed / alive (T,) bool, weights (T, B) belief mean
+before the trial (zeros (T, 0) for adapters without a belief).
 """
 from __future__ import annotations
 
@@ -17,8 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from occam_jax.model import Scalers
-from occam_jax.sharding import map_sharded
+from occam_jax.sharding import map_sharded, pad_leading
 from occam_jax.system import System
 
 
@@ -31,17 +39,12 @@ class Episode(NamedTuple):
     crashed: jax.Array
     alive: jax.Array
     weights: jax.Array
+    p_survive: jax.Array
+    fallback: jax.Array
     launched: jax.Array  # () bool: the initial segment did not crash
 
 
-def reward_of(system: System, scalers: Scalers, metrics_raw):
-    """J = r . standard-scaled inverted metrics; (..., M) -> (...)."""
-    y = scalers.scale_metrics(system.invert(metrics_raw))
-    return y @ jnp.asarray(system.cost_weights, y.dtype)
-
-
-def run_episode(system: System, adapter, scalers: Scalers, n_trials: int, params, task, key,
-                param_schedule=None) -> Episode:
+def run_episode(system: System, adapter, n_trials: int, params, task, key, param_schedule=None) -> Episode:
     """One robot's full online adaptation.  ``param_schedule`` (T, P) optionally changes the
     physical parameters per trial (e.g. a drifting friction); otherwise ``params`` (P,) is fixed."""
     k_init, k_seg0, k_adapter, k_loop = jax.random.split(key, 4)
@@ -55,15 +58,14 @@ def run_episode(system: System, adapter, scalers: Scalers, n_trials: int, params
         sim, context, a_state, alive = carry
         key, theta = inputs
         k_p, k_s, k_o = jax.random.split(key, 3)
-        weights = a_state.belief.mean if hasattr(a_state, "belief") else jnp.zeros((0,))
         g_unit, a_state, info = adapter.propose(a_state, context, k_p)
         gains = system.gains.denormalise(g_unit)
         seg = system.run_segment(theta, gains, task, sim, k_s)
-        y = scalers.scale_metrics(system.invert(seg.metrics))
         ok = alive & ~seg.crashed
-        a_state = adapter.observe(a_state, g_unit, y, ok, k_o)
-        out = (gains, seg.metrics, y @ jnp.asarray(system.cost_weights, y.dtype), info.mean_reward, info.std_reward,
-               alive & seg.crashed, alive, weights)
+        a_state = adapter.observe(a_state, g_unit, seg.metrics, ok, k_o)
+        weights = jnp.zeros((0,)) if info.weights is None else info.weights
+        out = (gains, seg.metrics, system.reward(seg.metrics), info.mean_reward, info.std_reward,
+               alive & seg.crashed, alive, weights, info.p_survive, info.fallback)
         return (seg.state, seg.context, a_state, ok), out
 
     init = (first.state, first.context, a_state, ~first.crashed)
@@ -71,9 +73,27 @@ def run_episode(system: System, adapter, scalers: Scalers, n_trials: int, params
     return Episode(*outs, launched=~first.crashed)
 
 
-def evaluate(system: System, adapter, scalers: Scalers, params, tasks, seeds, n_trials: int,
-             chunk: int = 256, progress: bool = True, desc: str = "eval", param_schedules=None) -> Episode:
-    """Every (run, seed) pair of a test set in vmapped, device-sharded calls.
+_PROGRAMS: dict = {}  # (system, n_trials) -> jitted batched episode
+
+
+def batched_episode(system: System, n_trials: int):
+    """jitted fn(adapter, batch) -> Episode over the leading axis of ``batch`` (params, task, key[, schedule])."""
+    if (system, n_trials) not in _PROGRAMS:
+        def one(adapter, b):
+            return run_episode(system, adapter, n_trials, b["params"], b["task"], b["key"], b.get("schedule"))
+
+        _PROGRAMS[system, n_trials] = jax.jit(jax.vmap(one, in_axes=(None, 0)))
+    return _PROGRAMS[system, n_trials]
+
+
+def compile_count() -> int:
+    """Programs compiled so far by :func:`evaluate` (over every system, trial count and adapter kind)."""
+    return sum(f._cache_size() for f in _PROGRAMS.values())
+
+
+def evaluate(system: System, adapter, params, tasks, seeds, n_trials: int, chunk: int = 256, progress: bool = True,
+             desc: str = "eval", param_schedules=None) -> Episode:
+    """Every (run, seed) pair of a test set in vmapped, device-sharded calls of one compiled program.
 
     params (R, P) and tasks (pytree with leading axis R) pair up into R runs; seeds (S,) ints.
     param_schedules (R, T, P) optional.  Returns an Episode of numpy arrays shaped (R, S, ...).
@@ -84,24 +104,18 @@ def evaluate(system: System, adapter, scalers: Scalers, params, tasks, seeds, n_
     R, S = params.shape[0], len(seeds)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
     rep = lambda x: np.repeat(np.asarray(x), S, axis=0)  # noqa: E731
-    batch = dict(
-        params=rep(params),
-        task=jax.tree.map(rep, tasks),
-        key=np.tile(np.asarray(keys), (R, 1)),
-    )
+    batch = dict(params=rep(params), task=jax.tree.map(rep, tasks), key=np.tile(np.asarray(keys), (R, 1)))
     if param_schedules is not None:
         batch["schedule"] = rep(param_schedules)
-
-    def one(b):
-        return run_episode(system, adapter, scalers, n_trials, b["params"], b["task"], b["key"], b.get("schedule"))
-
-    fn = jax.jit(jax.vmap(one))
     n = R * S
+    size = min(chunk, n)
+    size += (-size) % jax.device_count()
+    fn = batched_episode(system, n_trials)
     parts = []
     with tqdm(total=n, desc=desc, unit="run", disable=not progress) as bar:
-        for start in range(0, n, chunk):
-            part = jax.tree.map(lambda x: x[start : start + chunk], batch)
-            parts.append(map_sharded(fn, part))
-            bar.update(len(part["params"]))
+        for start in range(0, n, size):
+            part, m = pad_leading(jax.tree.map(lambda x: x[start: start + size], batch), size)
+            parts.append(jax.tree.map(lambda x: x[:m], map_sharded(lambda b: fn(adapter, b), part)))
+            bar.update(m)
     out = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
     return jax.tree.map(lambda x: x.reshape((R, S) + x.shape[1:]), out)

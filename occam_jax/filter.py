@@ -54,6 +54,16 @@ def update(belief: Belief, phi, y, Q, R) -> Belief:
     return Belief(mean, symmetrise(cov))
 
 
+def innovation_distance(belief: Belief, phi, y, Q, R):
+    """() squared Mahalanobis distance of the innovation y - Phi^T w under S = Phi^T (Sigma + Q) Phi + R.
+
+    Under the model it is chi-squared with M degrees of freedom: a gate on it rejects outliers.
+    """
+    innovation = y - phi.T @ belief.mean
+    S = symmetrise(phi.T @ (belief.cov + Q) @ phi + R)
+    return innovation @ psd_solve(S, innovation[:, None])[:, 0]
+
+
 def masked_update(belief: Belief, phi, y, Q, R, valid) -> Belief:
     """``update`` where ``valid`` (bool scalar) is True, the belief unchanged otherwise.
 

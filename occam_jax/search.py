@@ -4,22 +4,34 @@ score(g) = c . mu(g) + beta * sqrt(c^T S(g) c),  with  mu = Phi(g)^T w,  S = Phi
 and c = r + survival_weight * std_s * e_s  (r = the system's cost weights; beta > 0 explores,
 beta < 0 is risk-averse).  The second term values the predicted probability of finishing the
 interval without a crash (the system's ``survival_metric`` s, a 0/1 metric with standard
-deviation std_s in the training data) at ``survival_weight`` reward units: a crash ends a run,
-so it costs every later interval's reward, which the one-interval reward r . y cannot see.
+deviation std_s in the training data) at ``survival_weight`` reward units.
+
+Safe mode (``min_survival > 0``, robots): a chance constraint.  Only candidates whose
+predicted survival probability, lower-bounded by ``survival_kappa`` posterior standard
+deviations, is at least ``min_survival`` are eligible; when none is, the candidate with the
+highest lower bound is chosen (``fallback`` in the info).
+
 Candidates are ``n_samples`` uniform draws plus the previous optima and jittered copies of them
 (a fixed-size ring buffer keeps shapes static).  Optionally the best ``refine_top_k`` candidates
 are refined by projected gradient ascent on the same score through the differentiable model.
+
+The numbers that a sensitivity grid varies (``beta0``, ``beta_step``, ``survival_weight``,
+``min_survival``, ``survival_kappa``) travel as traced arrays (:class:`SearchHyper`), so one
+compiled program serves a whole grid; the sizes stay static (:class:`SearchConfig`).
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from occam_jax.filter import Belief
 from occam_jax.model import OccamModel
+
+_HYPER_FIELDS = ("beta0", "beta_step", "survival_weight", "min_survival", "survival_kappa")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,27 +46,69 @@ class SearchConfig:
     refine_steps: int = 10
     refine_step_size: float = 0.05
     survival_weight: float = 0.0  # reward units per unit of survival probability (robots)
+    min_survival: float = 0.0  # safe mode: chance-constraint threshold on P(survive); 0 = off
+    survival_kappa: float = 0.0  # safe mode: posterior stds subtracted from P(survive)
+
+    def __post_init__(self):
+        if self.n_samples < 1 or self.n_previous < 1:
+            raise ValueError(f"SearchConfig needs n_samples >= 1 and n_previous >= 1, got {self.n_samples}, "
+                             f"{self.n_previous}")
+        if not 0.0 <= self.min_survival <= 1.0:
+            raise ValueError(f"min_survival must lie in [0, 1], got {self.min_survival}")
 
     @property
     def n_candidates(self) -> int:
         return self.n_samples + self.n_previous * (1 + self.n_jitter)
 
+    def hyper(self) -> "SearchHyper":
+        return SearchHyper(**{k: jnp.asarray(getattr(self, k), jnp.float32) for k in _HYPER_FIELDS})
 
-class SearchInfo(NamedTuple):
+    def static(self) -> "SearchConfig":
+        """The same sizes with the traced numbers zeroed (one jit cache entry per size setting)."""
+        return dataclasses.replace(self, **{k: 0.0 for k in _HYPER_FIELDS})
+
+
+@struct.dataclass
+class SearchHyper:
+    """The traced search numbers, each a () float array (see the module docstring)."""
+
+    beta0: jax.Array
+    beta_step: jax.Array
+    survival_weight: jax.Array
+    min_survival: jax.Array
+    survival_kappa: jax.Array
+
+    def beta(self, trial):
+        return self.beta0 + self.beta_step * jnp.asarray(trial, jnp.float32)
+
+
+class AdaptInfo(NamedTuple):
+    """What an adapter reports about the gains it proposed (every field a () array)."""
+
     score: jax.Array  # () acquisition value of the chosen gains
     mean_reward: jax.Array  # () predicted r . mu
     std_reward: jax.Array  # () predicted std of r . y
     beta: jax.Array  # () uncertainty weight used
+    p_survive: jax.Array  # () predicted survival probability of the chosen gains (1 without a survival metric)
+    fallback: jax.Array  # () bool: no candidate met the chance constraint
+    weights: Any = None  # (B,) belief mean before the trial, for adapters that keep one
 
 
-def objective_weights(model: OccamModel, survival_weight: float):
+SearchInfo = AdaptInfo  # transitional name, removed once every adapter imports AdaptInfo
+
+
+def check_survival(model: OccamModel, cfg: SearchConfig) -> None:
+    """Raise ValueError when the config values survival but the model's system has no survival metric."""
+    if (cfg.survival_weight != 0.0 or cfg.min_survival > 0.0) and model.config.survival_metric is None:
+        raise ValueError("survival_weight / min_survival need a model of a system with a survival metric")
+
+
+def objective_weights(model: OccamModel, survival_weight):
     """(M,) weights c of the search objective c . y_scaled (see the module docstring)."""
     c = jnp.asarray(model.config.cost_weights, jnp.float32)
-    if survival_weight == 0.0:
-        return c
     k = model.config.survival_metric
     if k is None:
-        raise ValueError("survival_weight > 0 needs a model of a system with a survival_metric")
+        return c
     return c.at[k].add(survival_weight * model.scalers.metric_std[k])
 
 
@@ -72,14 +126,29 @@ def reward_moments(model: OccamModel, belief: Belief, task, latent, gains_unit):
     return _moments(phi, belief, jnp.asarray(model.config.cost_weights))
 
 
-def _score(model, belief, task, latent, beta, gains_unit, survival_weight: float = 0.0):
-    """(score, reward mean, reward std), each (N,)."""
+def survival_bound(model: OccamModel, belief: Belief, phi, kappa):
+    """(P(survive) mean, lower bound mean - kappa * std), each (N,), in probability units, clipped to [0, 1].
+
+    Without a survival metric every candidate survives with probability 1.
+    """
+    k = model.config.survival_metric
+    n = phi.shape[0]
+    if k is None:
+        return jnp.ones((n,)), jnp.ones((n,))
+    e = jnp.zeros((model.config.n_metrics,)).at[k].set(1.0)
+    m, s = _moments(phi, belief, e)
+    mu, sd = model.scalers.metric_mean[k], model.scalers.metric_std[k]
+    p = m * sd + mu
+    return jnp.clip(p, 0.0, 1.0), jnp.clip(p - kappa * s * sd, 0.0, 1.0)
+
+
+def _score(model, belief, task, latent, beta, gains_unit, hyper: SearchHyper):
+    """(score, reward mean, reward std, survival lower bound, survival mean), each (N,)."""
     phi = model.phi_unit(gains_unit, task, latent)
     mean, std = _moments(phi, belief, jnp.asarray(model.config.cost_weights))
-    if survival_weight == 0.0:
-        return mean + beta * std, mean, std
-    o_mean, o_std = _moments(phi, belief, objective_weights(model, survival_weight))
-    return o_mean + beta * o_std, mean, std
+    o_mean, o_std = _moments(phi, belief, objective_weights(model, hyper.survival_weight))
+    p, p_low = survival_bound(model, belief, phi, hyper.survival_kappa)
+    return o_mean + beta * o_std, mean, std, p_low, p
 
 
 def candidates(key, gain_dim: int, previous, previous_valid, cfg: SearchConfig):
@@ -95,11 +164,11 @@ def candidates(key, gain_dim: int, previous, previous_valid, cfg: SearchConfig):
     return pts, valid
 
 
-def refine(model, belief, task, latent, beta, starts, cfg: SearchConfig):
+def refine(model, belief, task, latent, beta, starts, cfg: SearchConfig, hyper: SearchHyper):
     """Projected gradient ascent from ``starts`` (K, G); returns the refined points (K, G)."""
 
     def total(g):
-        return jnp.sum(_score(model, belief, task, latent, beta, g, cfg.survival_weight)[0])
+        return jnp.sum(_score(model, belief, task, latent, beta, g, hyper)[0])
 
     grad = jax.grad(total)
 
@@ -113,17 +182,32 @@ def refine(model, belief, task, latent, beta, starts, cfg: SearchConfig):
     return out
 
 
+def select(score, valid, p_low, min_survival):
+    """Index of the best eligible candidate and whether the fallback was used.
+
+    Eligible: ``valid`` and ``p_low >= min_survival``.  When no candidate is eligible, the valid
+    candidate with the highest ``p_low`` (the safest) is chosen instead.
+    """
+    safe = valid & (p_low >= min_survival)
+    fallback = ~jnp.any(safe)
+    best = jnp.argmax(jnp.where(safe, score, -jnp.inf))
+    safest = jnp.argmax(jnp.where(valid, p_low, -jnp.inf))
+    return jnp.where(fallback, safest, best), fallback
+
+
 def search(model: OccamModel, belief: Belief, task, latent, previous, previous_valid, beta, key,
-           cfg: SearchConfig):
-    """Best normalised gains (G,) for one encoded context; returns (gains, SearchInfo)."""
+           cfg: SearchConfig, hyper: SearchHyper | None = None):
+    """Best normalised gains (G,) for one encoded context; returns (gains, AdaptInfo)."""
+    hyper = cfg.hyper() if hyper is None else hyper
     pts, valid = candidates(key, model.config.gain_dim, previous, previous_valid, cfg)
-    score, mean, std = _score(model, belief, task, latent, beta, pts, cfg.survival_weight)
-    score = jnp.where(valid, score, -jnp.inf)
+    score, mean, std, p_low, p = _score(model, belief, task, latent, beta, pts, hyper)
     if cfg.refine_top_k > 0:
-        _, top = jax.lax.top_k(score, cfg.refine_top_k)
-        refined = refine(model, belief, task, latent, beta, pts[top], cfg)
-        r_score, r_mean, r_std = _score(model, belief, task, latent, beta, refined, cfg.survival_weight)
+        _, top = jax.lax.top_k(jnp.where(valid, score, -jnp.inf), cfg.refine_top_k)
+        refined = refine(model, belief, task, latent, beta, pts[top], cfg, hyper)
+        extra = _score(model, belief, task, latent, beta, refined, hyper)
         pts = jnp.concatenate([pts, refined])
-        score, mean, std = (jnp.concatenate(p) for p in ((score, r_score), (mean, r_mean), (std, r_std)))
-    best = jnp.argmax(score)
-    return pts[best], SearchInfo(score[best], mean[best], std[best], jnp.asarray(beta, jnp.float32))
+        valid = jnp.concatenate([valid, jnp.ones(cfg.refine_top_k, bool)])
+        score, mean, std, p_low, p = (jnp.concatenate(z) for z in zip((score, mean, std, p_low, p), extra))
+    best, fallback = select(score, valid, p_low, hyper.min_survival)
+    return pts[best], AdaptInfo(score[best], mean[best], std[best], jnp.asarray(beta, jnp.float32), p[best],
+                                 fallback)

@@ -157,6 +157,14 @@ class ParamSpace:
             raise ValueError(f"{where}: {int(bad.sum())} parameter vector(s) outside the {box} box {b}")
 
 
+def cross(params, tasks) -> tuple[np.ndarray, Any]:
+    """Every parameter vector (N, P) with every task (leading axis K): params (N*K, P), tasks (N*K, ...)."""
+    params = np.asarray(params, np.float32)
+    n_t = jax.tree.leaves(tasks)[0].shape[0]
+    crossed = jax.tree.map(lambda x: np.tile(np.asarray(x), (params.shape[0],) + (1,) * (np.ndim(x) - 1)), tasks)
+    return np.repeat(params, n_t, axis=0), crossed
+
+
 @dataclasses.dataclass(frozen=True)
 class System:
     """Base class of every system (benchmarks and robots).
@@ -166,7 +174,11 @@ class System:
     y_scaled is the standard-scaled *inverted* metric vector.  Robots may name a
     ``survival_metric``: the index of a metric that is 1.0 when the interval ended without a
     crash and 0.0 otherwise (cost weight 0, so it is not part of the reported reward); the
-    search can value it (``SearchConfig.survival_weight``).
+    search can value it (``SearchConfig.survival_weight``, ``min_survival``).  A system with a
+    survival metric is a *robot*: its runs can crash.
+
+    Evaluation sets belong to the system: :meth:`test_set` builds them by name, and
+    :meth:`baseline_variants` offers fixed-gain controller variants (e.g. the quadrotor's L1).
     """
 
     name: str = "system"
@@ -182,6 +194,9 @@ class System:
     task_dim: int = 0
     ood_joint_side: bool = False
     survival_metric: int | None = None
+    # fixed reporting normaliser ((M,) mean, (M,) std of the inverted metrics; occam_jax.normaliser),
+    # attached by sims.get_system; None = the identity (toy systems in tests)
+    normaliser: tuple | None = None
 
     # -- sizes ---------------------------------------------------------------------------
     @property
@@ -222,6 +237,68 @@ class System:
     def sample_gains(self, key) -> jax.Array:
         """Random gains (G,) for dataset generation (default: uniform in the gain box)."""
         return self.gains.sample(key)
+
+    # -- evaluation sets -------------------------------------------------------------------
+    @property
+    def is_robot(self) -> bool:
+        return self.survival_metric is not None
+
+    def test_tasks(self) -> Any:
+        """Fixed test tasks (pytree with a leading axis) crossed with every test vehicle, or None to
+        draw one random task per vehicle (the benchmarks)."""
+        return None
+
+    def test_set_names(self) -> tuple[str, ...]:
+        return ("ood", "in_distribution")
+
+    def test_set(self, name: str, key, n: int) -> tuple[np.ndarray, Any]:
+        """``(params (R, P), tasks with leading axis R)`` of the evaluation set called ``name``:
+        :meth:`test_params` crossed with every fixed test task (robots) or paired with one random
+        task each (the benchmarks)."""
+        k_p, k_t = jax.random.split(key)
+        return self.with_test_tasks(self.test_params(name, k_p, n), k_t)
+
+    def test_params(self, name: str, key, n: int) -> np.ndarray:
+        """``(n, P)`` parameter vectors of the evaluation set ``name``.
+
+        ``"ood"``: outside the training box on every randomised dimension (robots: half with all
+        dimensions on one side, half with each side drawn independently); ``"in_distribution"``:
+        inside the training box.
+        """
+        if name == "ood":
+            return self._ood_params(key, n)
+        if name == "in_distribution":
+            return np.asarray(self.params.sample_train(key, (n,)))
+        raise ValueError(f"{self.name}: unknown test set {name!r}; choose one of {list(self.test_set_names())}")
+
+    def with_test_tasks(self, params, key) -> tuple[np.ndarray, Any]:
+        """Cross ``params`` (N, P) with the fixed test tasks, or pair each with a random task."""
+        params = np.asarray(params, np.float32)
+        tasks = self.test_tasks()
+        if tasks is None:
+            return params, jax.vmap(self.sample_task)(jax.random.split(key, params.shape[0]))
+        return cross(params, tasks)
+
+    def _ood_params(self, key, n: int) -> np.ndarray:
+        if not self.is_robot:
+            return np.asarray(self.params.sample_ood(key, (n,), joint_side=self.ood_joint_side))
+        k1, k2 = jax.random.split(key)
+        joint = self.params.sample_ood(k1, (n // 2,), joint_side=True)
+        free = self.params.sample_ood(k2, (n - n // 2,), joint_side=False)
+        return np.concatenate([np.asarray(joint), np.asarray(free)])
+
+    def baseline_variants(self) -> dict[str, "System"]:
+        """Named controller variants that run the nominal gains as a fixed-gain baseline (default none)."""
+        return {}
+
+    # -- reporting -------------------------------------------------------------------------
+    def reward(self, metrics_raw):
+        """Reported reward J = r . normalised inverted metrics with the fixed normaliser; (..., M) -> (...)."""
+        y = self.invert(metrics_raw)
+        if self.normaliser is not None:
+            mean, std = (jnp.asarray(v, y.dtype) for v in self.normaliser)
+            y = (y - mean) / std
+        return y @ jnp.asarray(self.cost_weights, y.dtype)
 
     # -- helpers -------------------------------------------------------------------------
     def empty_context(self) -> Context:

@@ -100,7 +100,7 @@ def test_bad_inputs_name_the_problem(tiny_branin):
         occam_jax.adapt_gains(model, state, _obs(model, [1.0, 2.0], np.nan), key, CFG)
     with pytest.raises(ValueError, match="outside the gain bounds"):
         occam_jax.adapt_gains(model, state, _obs(model, [100.0, 2.0], 1.0), key, CFG)
-    with pytest.raises(ValueError, match="context.task"):
+    with pytest.raises(ValueError, match="task"):
         occam_jax.init_adapt_state(model, Context(jnp.zeros((0, 0)), jnp.zeros((3,))))
 
 
@@ -116,12 +116,12 @@ def test_nan_under_jit_never_poisons_the_belief(tiny_branin):
 
 
 def test_first_gains_run_at_trial_zero_then_the_search_takes_over(tiny_branin):
-    from occam_jax.adapters import OccamAdapter
+    from occam_jax.adapters import occam
 
     model, system = tiny_branin["model"], tiny_branin["system"]
     g0 = jnp.asarray([0.3, 0.7])
-    plain = OccamAdapter(model, CFG.search)
-    warm = OccamAdapter(model, CFG.search, first_gains=g0)
+    plain = occam(model, CFG.search)
+    warm = occam(model, CFG.search, first_gains=g0)
     ctx = Context(jnp.zeros((0, 0)), jnp.zeros((0,)))
     key = jax.random.PRNGKey(0)
     s = warm.init(ctx)
@@ -130,8 +130,8 @@ def test_first_gains_run_at_trial_zero_then_the_search_takes_over(tiny_branin):
     # the reported prediction is the model's prediction for the gains actually run
     mean, _ = occam_jax.search.reward_moments(model, s.belief, jnp.zeros(0), jnp.zeros(0), g0[None])
     np.testing.assert_allclose(info.mean_reward, mean[0], rtol=1e-6)
-    s = warm.observe(s, g, jnp.zeros(1), True, key)
+    s = warm.observe(s, g, jnp.full(1, 3.0), True, key)
     g1, _, _ = warm.propose(s, ctx, key)
-    p = plain.observe(plain.init(ctx), g, jnp.zeros(1), True, key)
+    p = plain.observe(plain.init(ctx), g, jnp.full(1, 3.0), True, key)
     np.testing.assert_allclose(g1, plain.propose(p, ctx, key)[0])  # from trial 1 on: the plain search
     assert not np.allclose(g1, g0)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import report
-from occam_jax.adapters import NominalAdapter, OccamAdapter
+from occam_jax.adapters import NominalAdapter, occam
 from occam_jax.evaluate import Episode, evaluate
 from occam_jax.model import ModelConfig, Scalers, init_model
 from occam_jax.search import SearchConfig
@@ -39,8 +39,8 @@ SCALERS = Scalers(jnp.zeros(1), jnp.ones(1), jnp.zeros(2), jnp.ones(2), jnp.zero
 def test_a_crash_ends_the_run_and_is_never_observed():
     cfg = ModelConfig.for_system(SYSTEM, hidden=(8,), n_bases=3, encoder_hidden=(4,), latent_dim=2)
     model = init_model(cfg, SCALERS, jax.random.PRNGKey(0))
-    adapter = OccamAdapter(model, SearchConfig(n_samples=16, n_previous=4))
-    ep = evaluate(SYSTEM, adapter, SCALERS, np.full((1, 1), 0.5, np.float32), jnp.zeros((1, 0)), [0], 6,
+    adapter = occam(model, SearchConfig(n_samples=16, n_previous=4))
+    ep = evaluate(SYSTEM, adapter, np.full((1, 1), 0.5, np.float32), jnp.zeros((1, 0)), [0], 6,
                   progress=False)
     # trial t runs segment t+1; segment 3 (trial 2) crashes
     np.testing.assert_array_equal(ep.alive[0, 0], [True, True, True, False, False, False])
@@ -56,7 +56,7 @@ def test_a_crash_ends_the_run_and_is_never_observed():
 
 def test_launch_failure_is_reported():
     s = dataclasses.replace(SYSTEM, crash_at=0)
-    ep = evaluate(s, NominalAdapter(jnp.asarray([0.5])), SCALERS, np.full((2, 1), 0.5, np.float32),
+    ep = evaluate(s, NominalAdapter(jnp.asarray([0.5])), np.full((2, 1), 0.5, np.float32),
                   jnp.zeros((2, 0)), [0, 1], 3, progress=False)
     assert not ep.launched.any() and not ep.alive.any()
 
@@ -67,7 +67,7 @@ def test_robot_table_counts_crashes_and_zeroes_crashed_rewards():
     crashed = np.array([[[0, 0, 0, 0]], [[0, 1, 0, 0]]], bool)
     reward = np.array([[[1.0, 2.0, 3.0, 4.0]], [[5.0, 6.0, 7.0, 8.0]]])
     z = np.zeros((2, 1, T, 1))
-    ep = Episode(z, z, reward, reward, reward, crashed, alive, z, np.ones((2, 1), bool))
+    ep = Episode(z, z, reward, reward, reward, crashed, alive, z, reward, crashed, np.ones((2, 1), bool))
     row = report.robot_rows({"m": ep}, last_k=2)[0]
     assert row["crash %"] == "50.0"
     # run 1: (3+4)/2 = 3.5; run 2 crashed in trial 1, so its last two count 0 -> mean 1.75

@@ -6,7 +6,8 @@ import pytest
 
 from occam_jax.filter import Belief
 from occam_jax.model import ModelConfig, Scalers, init_model
-from occam_jax.search import SearchConfig, _score, candidates, objective_weights, reward_moments, search
+from occam_jax.search import (SearchConfig, _score, candidates, check_survival, objective_weights, reward_moments, search,
+                              select)
 
 B, M, G = 4, 3, 2
 
@@ -45,8 +46,8 @@ def test_survival_term_adds_the_predicted_survival_probability():
     g = jax.random.uniform(jax.random.PRNGKey(4), (32, G))
     task, latent = jnp.zeros(0), jnp.zeros(0)
     w_s = 2.5
-    s0, mean0, _ = _score(model, belief, task, latent, 0.0, g)
-    s1, mean1, _ = _score(model, belief, task, latent, 0.0, g, w_s)
+    s0, mean0, *_ = _score(model, belief, task, latent, 0.0, g, SearchConfig().hyper())
+    s1, mean1, *_ = _score(model, belief, task, latent, 0.0, g, SearchConfig(survival_weight=w_s).hyper())
     y_scaled = jnp.einsum("nbm,b->nm", model.phi_unit(g, task, latent), belief.mean)
     p_survive = model.scalers.unscale_metrics(y_scaled)[:, 2]
     np.testing.assert_allclose(s1 - s0, w_s * (p_survive - 0.6), rtol=1e-4, atol=1e-5)
@@ -66,5 +67,7 @@ def test_a_large_survival_weight_picks_the_safest_candidate():
 
 def test_survival_weight_without_a_survival_metric_is_an_error():
     model = _model(survival_metric=None)
-    with pytest.raises(ValueError, match="survival_metric"):
-        objective_weights(model, 1.0)
+    with pytest.raises(ValueError, match="survival metric"):
+        check_survival(model, SearchConfig(survival_weight=1.0))
+    with pytest.raises(ValueError, match="survival metric"):
+        check_survival(model, SearchConfig(min_survival=0.9))

@@ -11,7 +11,7 @@ SCRIPT = textwrap.dedent("""
     sys.path.insert(0, {root!r})
     from sims import get_system
     from occam_jax import dataset
-    from occam_jax.adapters import OccamAdapter
+    from occam_jax.adapters import occam
     from occam_jax.evaluate import evaluate
     from occam_jax.model import ModelConfig, fit_scalers, init_model
     from occam_jax.search import SearchConfig
@@ -19,9 +19,9 @@ SCRIPT = textwrap.dedent("""
     data = dataset.load(dataset.generate(s, {out!r} + "/ds", 10, 8, seed=1, chunk_tasks=10, progress=False), s)
     sc = fit_scalers(s, jnp.asarray(data["metrics"]), data["history"], data["task"])
     m = init_model(ModelConfig.for_system(s, hidden=(8,), n_bases=3), sc, jax.random.PRNGKey(0))
-    ad = OccamAdapter(m, SearchConfig(n_samples=64, n_previous=4, beta0=0.5))
+    ad = occam(m, SearchConfig(n_samples=64, n_previous=4, beta0=0.5))
     params = s.params.sample_ood(jax.random.PRNGKey(2), (3,))
-    ep = evaluate(s, ad, sc, params, jnp.zeros((3, 0)), [0, 1, 2], 4, progress=False)
+    ep = evaluate(s, ad, params, jnp.zeros((3, 0)), [0, 1, 2], 4, progress=False)
     np.savez({out!r} + "/out.npz", metrics=data["metrics"], gains=data["gains"], eval_gains=ep.gains,
              eval_reward=ep.reward, n=len(jax.devices()))
 """)

@@ -31,6 +31,9 @@ K_Z = 7.553e-7  # induced inflow, N/(rad/s * m/s), along the rotor axis
 
 PARAM_NAMES = ("mass", "Ixx", "Iyy", "Izz", "k_eta")
 NOMINAL = (0.03, 1.43e-5, 1.43e-5, 2.89e-5, 2.3e-8)
+# A Hummingbird-class vehicle: far outside even the full box, 5x the Crazyflie's mass (the last
+# out-of-distribution test vehicle).
+HUMMINGBIRD = (0.15, 3.65e-3, 3.68e-3, 7e-3, 2e-6)
 TRAIN_BOX = Box(low=(0.02, 2e-6, 2e-6, 2e-6, 2e-8), high=(0.09, 9e-4, 9e-4, 9e-4, 8e-7))
 FULL_BOX = Box(low=(0.01, 1e-6, 1e-6, 1e-6, 1e-8), high=(0.1, 1e-3, 1e-3, 1e-3, 1e-6))
 
@@ -71,10 +74,8 @@ def _sample(space: "QuadParamSpace", key, shape, kind: str, joint_side: bool):
     with jax.ensure_compile_time_eval():
         if kind == "train":
             fn = lambda k, s: ParamSpace.sample_train(space, k, s)
-        elif kind == "ood":
-            fn = lambda k, s: ParamSpace.sample_ood(space, k, s, joint_side)
         else:
-            fn = lambda k, s: space.full.sample(k, s)
+            fn = lambda k, s: ParamSpace.sample_ood(space, k, s, joint_side)
         return resample_flyable(key, fn, shape)
 
 
@@ -88,21 +89,5 @@ class QuadParamSpace(ParamSpace):
     def sample_ood(self, key, shape=(), joint_side: bool = False):
         return _sample(self, key, tuple(shape), "ood", bool(joint_side))
 
-    def sample_full(self, key, shape=()):
-        return _sample(self, key, tuple(shape), "full", False)
-
 
 PARAM_SPACE = QuadParamSpace(names=PARAM_NAMES, train=TRAIN_BOX, full=FULL_BOX)
-
-
-def inertia_is_physical(params) -> np.ndarray:
-    """(...,5) -> (...,) bool: principal moments satisfy the triangle inequality.
-
-    The paper's boxes sample Ixx, Iyy, Izz independently, so many draws (and the nominal
-    Crazyflie: 1.43e-5 + 1.43e-5 < 2.89e-5) violate it.  The rigid-body equations do not
-    need it; MuJoCo only checks it at XML compile time, so the simulator writes the
-    moments straight into ``mjx.Model.body_inertia`` and never fails on it.
-    """
-    p = np.asarray(params)
-    i1, i2, i3 = p[..., 1], p[..., 2], p[..., 3]
-    return (i1 + i2 >= i3) & (i2 + i3 >= i1) & (i1 + i3 >= i2)

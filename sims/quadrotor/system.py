@@ -10,6 +10,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from occam_jax.system import Box, Context, ParamSpace, Segment, System
 
@@ -103,6 +104,33 @@ class QuadrotorSystem(System):
         return int(round(self.ctrl_dt / self.dt))
 
     # ------------------------------------------------------------------ tasks and state
+    def test_tasks(self) -> T.EllipseTask:
+        """Every test vehicle flies each of the fixed test ellipses."""
+        return T.fixed_test_tasks()
+
+    def test_set_names(self) -> tuple[str, ...]:
+        return ("ood", "in_distribution", "hummingbird")
+
+    def test_params(self, name: str, key, n: int):
+        """``ood``: ``n - 1`` vehicles outside the training box plus the Hummingbird; ``in_distribution``:
+        the nominal Crazyflie plus ``n - 1`` vehicles at nominal + U[0, 0.05) of the normalised training
+        box, keeping only those that pass the hover rule; ``hummingbird``: that vehicle alone."""
+        if name == "ood":
+            return np.concatenate([super().test_params("ood", key, n - 1), np.asarray([P.HUMMINGBIRD], np.float32)])
+        if name == "in_distribution":
+            lo, hi = (np.asarray(b) for b in self.params.train.arrays())
+            u = (np.asarray(P.NOMINAL) - lo) / (hi - lo) + 0.05 * np.asarray(jax.random.uniform(key, (n - 1, 5)))
+            near = lo + np.clip(u, 0.0, 1.0) * (hi - lo)
+            near = near[np.asarray(P.can_hover(near))]
+            return np.concatenate([np.asarray([P.NOMINAL]), near]).astype(np.float32)
+        if name == "hummingbird":
+            return np.asarray([P.HUMMINGBIRD], np.float32)
+        return super().test_params(name, key, n)
+
+    def baseline_variants(self) -> dict:
+        """L1-adaptive: the nominal gains on the controller with the L1 force estimator."""
+        return {} if self.controller == "l1" else {"L1-adaptive": dataclasses.replace(self, controller="l1")}
+
     def sample_task(self, key) -> T.EllipseTask:
         """Training ellipse (the original's distribution; with max_freq 0.7 most draws need more
         acceleration than a Crazyflie has, see NOTES.md)."""

@@ -128,6 +128,10 @@ class QuadrupedSystem(System):
         return (self.dt, self.solver_iterations, self.ls_iterations)
 
     # ------------------------------------------------------------------ tasks, gains, state
+    def test_tasks(self) -> jax.Array:
+        """Every test vehicle runs each of the 8 test commands."""
+        return fixed_test_tasks()
+
     def sample_task(self, key) -> jax.Array:
         """A training velocity command (vx, vy, wz) ~ U(task_low, task_high)."""
         lo, hi = jnp.asarray(self.task_low, jnp.float32), jnp.asarray(self.task_high, jnp.float32)

@@ -98,6 +98,10 @@ class RaceCar(System):
         """Tracks of explicit seeds (e.g. TEST_TRACK_SEEDS), leading axis len(seeds)."""
         return jax.tree.map(jnp.asarray, trk.make_tracks(seeds))
 
+    def test_tasks(self) -> trk.Track:
+        """Every test car drives each of the test tracks (TEST_TRACK_SEEDS)."""
+        return self.tasks(list(TEST_TRACK_SEEDS))
+
     def sample_task(self, key) -> trk.Track:
         bank = self.task_bank()
         return trk.take(bank, jax.random.randint(key, (), 0, self.bank_size))

@@ -1,8 +1,18 @@
-"""Data parallelism over all visible devices: one 1-D mesh, the leading batch axis split on it.
+"""Data parallelism over every device of every process: one 1-D mesh, the leading axis split on it.
 
 The same code runs on one CPU, on ``--xla_force_host_platform_device_count=4`` fake CPU
-devices, or on several GPUs: arrays are padded to a multiple of the device count, placed with
-a ``NamedSharding`` over the ``"batch"`` axis, and jitted functions follow the placement.
+devices, on several GPUs, or on N processes joined by ``occam_jax.distributed``: a host
+pytree (the same on every process) is padded to a fixed size that is a multiple of the global
+device count, each process places only the rows of its own devices
+(``jax.make_array_from_callback``), the jitted function follows the placement, and the result
+is gathered back to host numpy on every process.
+
+    out = map_sharded(fn, batch)             # fn: jitted, maps a leading-axis batch
+    out = map_sharded(fn, part, size=256)    # pad every chunk to 256 rows: one compile
+    out = map_sharded(g, part, size=256, shared=adapter)   # g(adapter, part), adapter replicated
+
+Each row is computed exactly as in a one-process run (the per-row program is the same), which
+``tests/test_distributed.py`` checks bit for bit.
 """
 from __future__ import annotations
 
@@ -10,35 +20,89 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+AXIS = "batch"
+
 
 def batch_mesh() -> Mesh:
-    return Mesh(np.asarray(jax.devices()), ("batch",))
+    """A 1-D mesh over all devices of all processes (``jax.devices()``), axis ``"batch"``."""
+    return Mesh(np.asarray(jax.devices()), (AXIS,))
 
 
-def pad_leading(tree, multiple: int):
-    """Pad the leading axis of every leaf (by repeating its last row) to a multiple; returns (tree, n)."""
+def padded_size(n: int, size: int | None = None) -> int:
+    """Rows after padding: ``max(n, size)`` rounded up to a multiple of the global device count."""
+    if n < 1:
+        raise ValueError(f"need at least one row, got {n}")
+    if size is not None and size < n:
+        raise ValueError(f"size={size} is smaller than the batch ({n} rows)")
+    d = jax.device_count()
+    m = n if size is None else size
+    return -(-m // d) * d
+
+
+def pad_leading(tree, multiple: int, size: int | None = None):
+    """Pad every leaf's leading axis by repeating its last row, to ``size`` (if given) rounded
+    up to a multiple of ``multiple``; returns (tree, original n)."""
     leaves = jax.tree.leaves(tree)
     n = leaves[0].shape[0]
-    pad = (-n) % multiple
+    if any(x.shape[0] != n for x in leaves):
+        raise ValueError(f"leaves disagree on the leading axis: {[x.shape for x in leaves]}")
+    target = -(-(n if size is None else max(n, size)) // multiple) * multiple
+    pad = target - n
     if pad == 0:
         return tree, n
     return jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], pad, axis=0)], axis=0), tree), n
 
 
-def shard_leading(tree):
-    """Place a pytree with its leading axis split over all devices; returns (tree, original n)."""
+def shard_leading(tree, size: int | None = None):
+    """Place a host pytree with its leading axis split over all devices of all processes;
+    returns (tree of global jax.Arrays, original n).  Every process passes the same values;
+    each one transfers only the rows of its own devices."""
     mesh = batch_mesh()
     tree = jax.tree.map(np.asarray, tree)
-    tree, n = pad_leading(tree, mesh.devices.size)
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    return jax.device_put(tree, sharding), n
+    tree, n = pad_leading(tree, mesh.devices.size, size)
+    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+
+    def place(x):
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+    return jax.tree.map(place, tree), n
 
 
-def map_sharded(fn, tree):
+def replicate(tree):
+    """Place a host pytree (e.g. a model or an adapter) whole on every device of every process.
+    A no-op on one device."""
+    if jax.device_count() == 1:
+        return tree
+    sharding = NamedSharding(batch_mesh(), PartitionSpec())
+
+    def place(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+    return jax.tree.map(place, tree)
+
+
+def gather(tree):
+    """Global jax.Arrays -> host numpy arrays, complete on every process."""
+    if jax.process_count() == 1:
+        return jax.tree.map(np.asarray, tree)
+    from jax.experimental import multihost_utils
+
+    return jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), tree)
+
+
+def map_sharded(fn, tree, size: int | None = None, shared=None):
     """Apply a batched (leading-axis) jitted ``fn`` to ``tree`` sharded over all devices.
 
-    Returns host numpy arrays with the padding removed.
+    tree: host pytree, leading axis n (identical on every process in a multi-process run);
+    size: pad to this many rows (>= n) so that calls with different n compile once; the
+    padding is rounded up to a multiple of the global device count either way;
+    shared: optional pytree (a model, an adapter) replicated on every device and passed
+    first: ``fn(shared, tree)``.  Pass arrays a jitted ``fn`` needs this way, not by closure
+    over device arrays, so they are on the mesh in a multi-process run.
+    Returns host numpy arrays with the padding removed, on every process.
     """
-    placed, n = shard_leading(tree)
-    out = fn(placed)
-    return jax.tree.map(lambda x: np.asarray(x)[:n], out)
+    placed, n = shard_leading(tree, size)
+    out = fn(placed) if shared is None else fn(replicate(shared), placed)
+    out = gather(out)
+    return jax.tree.map(lambda x: x[:n], out)

@@ -1,4 +1,7 @@
-"""Dataset generation: right shapes and values, resumable chunks, clear errors."""
+"""Dataset generation: true values, per-task keys, resumable chunks, fingerprints, healing, errors."""
+import json
+
+import jax
 import numpy as np
 import pytest
 
@@ -6,8 +9,10 @@ from occam_jax import dataset
 from sims import get_system
 
 
-def test_dataset_values_are_the_true_function(tiny_branin):
-    system, data = tiny_branin["system"], tiny_branin["data"]
+def test_dataset_values_are_the_true_function(tmp_path):
+    system = get_system("branin")
+    data = dataset.load(dataset.generate(system, tmp_path / "d", 8, 4, seed=0, chunk_tasks=4, progress=False),
+                        system)
     f = system.evaluate(data["gains"], data["params"][:, None, :])
     np.testing.assert_allclose(data["metrics"][..., 0], f, rtol=1e-5)
     assert np.all(system.params.train.contains(data["params"]))
@@ -15,26 +20,104 @@ def test_dataset_values_are_the_true_function(tiny_branin):
     assert data["valid"].all()
 
 
+def test_task_i_draws_from_fold_in_of_the_seed_so_a_larger_dataset_extends_a_smaller(tmp_path):
+    system = get_system("hartmann")
+    small = dataset.load(dataset.generate(system, tmp_path / "s", 6, 4, seed=5, chunk_tasks=4, progress=False),
+                         system)
+    large = dataset.load(dataset.generate(system, tmp_path / "l", 12, 4, seed=5, chunk_tasks=4, progress=False),
+                         system)
+    for k in dataset.FIELDS:
+        np.testing.assert_array_equal(large[k][:6], small[k], err_msg=k)
+    # the documented key scheme, rebuilt by hand: theta_i from the first half of fold_in(PRNGKey(seed), i)
+    for i in (0, 6, 11):
+        k_theta = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(5), i))[0]
+        np.testing.assert_array_equal(large["params"][i], np.asarray(system.params.sample_train(k_theta)))
+    other = dataset.load(dataset.generate(system, tmp_path / "o", 6, 4, seed=6, chunk_tasks=4, progress=False),
+                         system)
+    assert not np.array_equal(other["params"], small["params"])
+
+
 def test_interrupted_generation_resumes_identically(tmp_path):
     system = get_system("hartmann")
-    a = dataset.generate(system, tmp_path / "a", 30, 8, seed=3, chunk_tasks=10, progress=False)
+    a = dataset.generate(system, tmp_path / "a", 12, 4, seed=3, chunk_tasks=4, progress=False)
     b_dir = tmp_path / "b"
-    dataset.generate(system, b_dir, 30, 8, seed=3, chunk_tasks=10, progress=False)
+    dataset.generate(system, b_dir, 12, 4, seed=3, chunk_tasks=4, progress=False)
     # simulate an interruption: the final file and one chunk are gone, another chunk is torn
     (b_dir / "dataset.npz").unlink()
     (b_dir / "dataset.json").unlink()
-    (b_dir / "chunks" / "chunk_000010.npz").unlink()
-    (b_dir / "chunks" / "chunk_000020.npz").write_bytes(b"torn")
-    b = dataset.generate(system, b_dir, 30, 8, seed=3, chunk_tasks=10, progress=False)
+    (b_dir / "chunks" / "chunk_000004.npz").unlink()
+    (b_dir / "chunks" / "chunk_000008.npz").write_bytes(b"torn")
+    b = dataset.generate(system, b_dir, 12, 4, seed=3, chunk_tasks=4, progress=False)
     da, db = dataset.load(a, system), dataset.load(b, system)
     for k in dataset.FIELDS:
         np.testing.assert_array_equal(da[k], db[k])
+
+
+def test_complete_npz_without_its_json_is_healed_from_the_chunks(tmp_path):
+    system = get_system("branin")
+    d = tmp_path / "d"
+    path = dataset.generate(system, d, 8, 4, seed=0, chunk_tasks=4, progress=False)
+    before = dataset.load(path, system)
+    (d / "dataset.json").unlink()  # killed between writing dataset.npz and dataset.json
+    assert dataset.generate(system, d, 8, 4, seed=0, chunk_tasks=4, progress=False) == path
+    assert dataset.fingerprint(d) == dataset.make_fingerprint(system, 8, 4, 0)
+    after = dataset.load(path, system)
+    for k in dataset.FIELDS:
+        np.testing.assert_array_equal(after[k], before[k])
+    # without chunks there is nothing to tell what made the file: refuse, do not guess
+    (d / "dataset.json").unlink()
+    for f in (d / "chunks").iterdir():
+        f.unlink()
+    (d / "chunks").rmdir()
+    with pytest.raises(dataset.StaleOutputError, match="--fresh"):
+        dataset.generate(system, d, 8, 4, seed=0, chunk_tasks=4, progress=False)
+
+
+def test_fingerprint_is_a_hash_of_system_options_sizes_and_seed(tmp_path):
+    branin, hartmann = get_system("branin"), get_system("hartmann")
+    base = dataset.make_fingerprint(hartmann, 12, 4, 0)
+    variants = [dataset.make_fingerprint(branin, 12, 4, 0),
+                dataset.make_fingerprint(get_system("hartmann", form="signed"), 12, 4, 0),
+                dataset.make_fingerprint(hartmann, 13, 4, 0), dataset.make_fingerprint(hartmann, 12, 5, 0),
+                dataset.make_fingerprint(hartmann, 12, 4, 1)]
+    assert len({base, *variants}) == 6
+    assert dataset.make_fingerprint(get_system("hartmann"), 12, 4, 0) == base  # a fresh but equal system
+    path = dataset.generate(hartmann, tmp_path / "d", 12, 4, seed=0, chunk_tasks=4, progress=False)
+    assert dataset.fingerprint(path) == dataset.fingerprint(tmp_path / "d") == base
+
+
+def test_stale_fingerprint_refuses_with_one_line_naming_folder_and_fix(tmp_path):
+    system = get_system("branin")
+    d = tmp_path / "d"
+    dataset.generate(system, d, 4, 4, seed=0, chunk_tasks=4, progress=False)
+    assert issubclass(dataset.StaleOutputError, ValueError)
+    for kwargs in (dict(seed=1), dict(n_tasks=5), dict(points_per_task=5)):
+        args = dict(n_tasks=4, points_per_task=4, seed=0) | kwargs
+        with pytest.raises(dataset.StaleOutputError) as err:
+            dataset.generate(system, d, chunk_tasks=4, progress=False, **args)
+        msg = str(err.value)
+        assert "\n" not in msg and str(d) in msg and "--fresh" in msg
+    # chunks left by an interrupted run of other settings are not mixed into a new dataset
+    (d / "dataset.npz").unlink()
+    (d / "dataset.json").unlink()
+    with pytest.raises(dataset.StaleOutputError, match="chunks"):
+        dataset.generate(system, d, 4, 4, seed=1, chunk_tasks=4, progress=False)
+    # a dataset recorded before fingerprints existed is stale too
+    e = tmp_path / "e"
+    dataset.generate(system, e, 4, 4, seed=0, chunk_tasks=4, progress=False)
+    (e / "dataset.json").write_text(json.dumps(dict(system="branin", n_tasks=4, points_per_task=4, seed=0)))
+    with pytest.raises(dataset.StaleOutputError, match="fingerprint"):
+        dataset.fingerprint(e)
+    with pytest.raises(dataset.StaleOutputError, match="--fresh"):
+        dataset.generate(system, e, 4, 4, seed=0, chunk_tasks=4, progress=False)
 
 
 def test_dataset_errors(tmp_path):
     system = get_system("branin")
     with pytest.raises(FileNotFoundError, match="make dataset"):
         dataset.load(tmp_path / "none", system)
+    with pytest.raises(FileNotFoundError, match="dataset.json"):
+        dataset.fingerprint(tmp_path / "none")
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="corrupt"):
@@ -42,5 +125,5 @@ def test_dataset_errors(tmp_path):
     path = dataset.generate(system, tmp_path / "d", 4, 4, seed=0, chunk_tasks=4, progress=False)
     with pytest.raises(ValueError, match="shape"):
         dataset.load(path, get_system("hartmann"))
-    with pytest.raises(ValueError, match="different settings"):
-        dataset.generate(system, tmp_path / "d", 5, 4, seed=0, chunk_tasks=4, progress=False)
+    with pytest.raises(ValueError, match=">= 1"):
+        dataset.generate(system, tmp_path / "z", 0, 4, seed=0, progress=False)

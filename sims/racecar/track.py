@@ -232,8 +232,12 @@ def make_track(seed: int) -> Track:
 
 @functools.lru_cache(maxsize=8)
 def track_bank(start: int, count: int) -> Track:
-    """Cached bank of the tracks with seeds start .. start+count-1, as jax arrays (N, ...)."""
-    return jax.tree.map(jnp.asarray, make_tracks(range(start, start + count)))
+    """Cached bank of the tracks with seeds start .. start+count-1, as jax arrays (N, ...).
+
+    Built as concrete arrays even when first asked for inside a trace (so the cache never
+    holds a tracer of one jitted function)."""
+    with jax.ensure_compile_time_eval():
+        return jax.tree.map(jnp.asarray, make_tracks(range(start, start + count)))
 
 
 def take(bank: Track, i) -> Track:

@@ -1,5 +1,6 @@
 """occam-jax: online controller-gain adaptation with meta-learned models (OCCAM), in JAX."""
-from occam_jax.adapt import AdaptConfig, Observation, adapt_gains, init_adapt_state
+from occam_jax.adapt import AdaptConfig, Observation, adapt_gains, init_adapt_state, propose_gains
+from occam_jax.adapters import AdaptInfo, context_only, no_meta, nominal, occam
 from occam_jax.checkpoint import load_model, save_model
 from occam_jax.filter import Belief
 from occam_jax.model import ModelConfig, OccamModel
@@ -7,6 +8,7 @@ from occam_jax.search import SearchConfig
 from occam_jax.system import Context, Segment, System
 
 __all__ = [
-    "AdaptConfig", "Belief", "Context", "ModelConfig", "Observation", "OccamModel", "SearchConfig", "Segment",
-    "System", "adapt_gains", "init_adapt_state", "load_model", "save_model",
+    "AdaptConfig", "AdaptInfo", "Belief", "Context", "ModelConfig", "Observation", "OccamModel", "SearchConfig",
+    "Segment", "System", "adapt_gains", "context_only", "init_adapt_state", "load_model", "no_meta", "nominal",
+    "occam", "propose_gains", "save_model",
 ]

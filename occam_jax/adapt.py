@@ -97,6 +97,21 @@ def _adapt(adapter: OccamAdapter, state: OccamState, observation: Observation, k
     )
 
 
+@jax.jit
+def _propose(adapter: OccamAdapter, state: OccamState, context: Context, key):
+    new_unit, state, info = adapter.propose(state, context, jax.random.split(key)[1])
+    return adapter.model.scalers.gains_from_unit(new_unit), state, info
+
+
+def propose_gains(model: OccamModel, state: OccamState, context: Context, key, config: AdaptConfig = AdaptConfig()):
+    """The first gains, before anything was observed: one ``propose`` of the OCCAM adapter.
+
+    Returns ``(gains (G,), new_state, AdaptInfo)``.  Later calls use :func:`adapt_gains`.
+    """
+    _check_context(model, context, batched=False)
+    return _propose(config.adapter(model), state, context, key)
+
+
 def adapt_gains(model: OccamModel, state: OccamState, observation: Observation, key,
                 config: AdaptConfig = AdaptConfig()):
     """Learn from ``observation`` and choose the next gains.

@@ -44,32 +44,42 @@ class Episode(NamedTuple):
     launched: jax.Array  # () bool: the initial segment did not crash
 
 
+def episode_keys(key, n_trials: int):
+    """The keys of one episode: (init, initial segment, adapter keys (T+1, 2), segment keys (T, 2)).
+
+    Adapter key ``t`` is split as ``adapt_gains`` splits its key: the first half observes the
+    result of trial ``t - 1``, the second half proposes the gains of trial ``t``.  So a robot
+    driven by ``propose_gains`` and then ``adapt_gains`` with these keys repeats an episode exactly.
+    """
+    k_init, k_seg0, k_adapter, k_loop = jax.random.split(key, 4)
+    return k_init, k_seg0, jax.random.split(k_adapter, n_trials + 1), jax.random.split(k_loop, n_trials)
+
+
 def run_episode(system: System, adapter, n_trials: int, params, task, key, param_schedule=None) -> Episode:
     """One robot's full online adaptation.  ``param_schedule`` (T, P) optionally changes the
     physical parameters per trial (e.g. a drifting friction); otherwise ``params`` (P,) is fixed."""
-    k_init, k_seg0, k_adapter, k_loop = jax.random.split(key, 4)
+    k_init, k_seg0, k_adapt, k_seg = episode_keys(key, n_trials)
     state = system.init_state(params, task, k_init)
     nominal = jnp.asarray(system.nominal_gains, jnp.float32)
     first = system.run_initial(params, nominal, task, state, k_seg0)
-    a_state = adapter.init(first.context, k_adapter)
+    a_state = adapter.init(first.context, k_adapt[0])
     schedule = jnp.broadcast_to(params, (n_trials,) + params.shape) if param_schedule is None else param_schedule
 
     def trial(carry, inputs):
         sim, context, a_state, alive = carry
-        key, theta = inputs
-        k_p, k_s, k_o = jax.random.split(key, 3)
-        g_unit, a_state, info = adapter.propose(a_state, context, k_p)
+        k_here, k_next, k_s, theta = inputs
+        g_unit, a_state, info = adapter.propose(a_state, context, jax.random.split(k_here)[1])
         gains = system.gains.denormalise(g_unit)
         seg = system.run_segment(theta, gains, task, sim, k_s)
         ok = alive & ~seg.crashed
-        a_state = adapter.observe(a_state, g_unit, seg.metrics, ok, k_o)
+        a_state = adapter.observe(a_state, g_unit, seg.metrics, ok, jax.random.split(k_next)[0])
         weights = jnp.zeros((0,)) if info.weights is None else info.weights
         out = (gains, seg.metrics, system.reward(seg.metrics), info.mean_reward, info.std_reward,
                alive & seg.crashed, alive, weights, info.p_survive, info.fallback)
         return (seg.state, seg.context, a_state, ok), out
 
     init = (first.state, first.context, a_state, ~first.crashed)
-    _, outs = jax.lax.scan(trial, init, (jax.random.split(k_loop, n_trials), schedule))
+    _, outs = jax.lax.scan(trial, init, (k_adapt[:-1], k_adapt[1:], k_seg, schedule))
     return Episode(*outs, launched=~first.crashed)
 
 

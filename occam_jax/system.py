@@ -287,6 +287,12 @@ class System:
         free = self.params.sample_ood(k2, (n - n // 2,), joint_side=False)
         return np.concatenate([np.asarray(joint), np.asarray(free)])
 
+    @property
+    def nominal_params(self) -> np.ndarray:
+        """(P,) the design-point parameters (robots: the nominal vehicle; default the training-box centre)."""
+        lo, hi = (np.asarray(b, np.float32) for b in (self.params.train.low, self.params.train.high))
+        return 0.5 * (lo + hi)
+
     def baseline_variants(self) -> dict[str, "System"]:
         """Named controller variants that run the nominal gains as a fixed-gain baseline (default none)."""
         return {}

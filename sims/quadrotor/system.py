@@ -104,6 +104,10 @@ class QuadrotorSystem(System):
         return int(round(self.ctrl_dt / self.dt))
 
     # ------------------------------------------------------------------ tasks and state
+    @property
+    def nominal_params(self) -> np.ndarray:
+        return np.asarray(P.NOMINAL, np.float32)
+
     def test_tasks(self) -> T.EllipseTask:
         """Every test vehicle flies each of the fixed test ellipses."""
         return T.fixed_test_tasks()

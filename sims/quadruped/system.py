@@ -128,6 +128,10 @@ class QuadrupedSystem(System):
         return (self.dt, self.solver_iterations, self.ls_iterations)
 
     # ------------------------------------------------------------------ tasks, gains, state
+    @property
+    def nominal_params(self) -> np.ndarray:
+        return np.asarray(NOMINAL_PARAMS, np.float32)
+
     def test_tasks(self) -> jax.Array:
         """Every test vehicle runs each of the 8 test commands."""
         return fixed_test_tasks()

@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from occam_jax.system import Box, Context, ParamSpace, Segment, System
 from sims.racecar import controller as ctl
@@ -45,6 +46,22 @@ def _history(st: SimState) -> jax.Array:
     """(H, 6) the ring buffer in time order (oldest first; zeros first if fewer than H steps)."""
     h = st.hist.shape[1]
     return jnp.roll(st.hist, -jnp.mod(st.steps, h), axis=1).T
+
+
+class SegmentCarry(NamedTuple):
+    """The loop state of one segment: sim, controller memory (target, tx, ty, lat), steps k,
+    metric sums (3 scalars), crash flag, and the start waypoint."""
+
+    sim: SimState
+    ctrl: tuple
+    k: jax.Array
+    sums: tuple
+    hit: jax.Array
+    start: jax.Array
+
+
+POOL_LANES = 512  # cars driving at once in run_points
+POOL_BLOCK = 32  # steps between lane refills in run_points
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +114,10 @@ class RaceCar(System):
     def tasks(self, seeds) -> trk.Track:
         """Tracks of explicit seeds (e.g. TEST_TRACK_SEEDS), leading axis len(seeds)."""
         return jax.tree.map(jnp.asarray, trk.make_tracks(seeds))
+
+    @property
+    def nominal_params(self) -> np.ndarray:
+        return np.asarray(NOMINAL_PARAMS, np.float32)
 
     def test_tasks(self) -> trk.Track:
         """Every test car drives each of the test tracks (TEST_TRACK_SEEDS)."""
@@ -179,38 +200,109 @@ class RaceCar(System):
         del key
         gains = jnp.asarray(gains, jnp.float32)
         cp = dyn.car_params(params)
+        carry = jax.lax.while_loop(self.segment_running, lambda c: self.segment_step(cp, gains, task, c),
+                                   self.segment_begin(cp, task, state))
+        return self.segment_end(cp, task, carry)
+
+    # The pieces of run_segment (begin, step while running, end), shared with run_points.
+    def segment_begin(self, cp, task: trk.Track, state: SimState) -> SegmentCarry:
         ctrl0 = self._segment_start(cp, task, state)
-        start = ctrl0[0] - 5  # the car's nearest waypoint
-
-        def cond(c):
-            sim, ctrl, k, sums, hit = c
-            return (k < self.max_steps) & ~hit & (sim.idx - start < self.segment_length)
-
-        def body(c):
-            sim, ctrl, k, sums, hit = c
-            sim, ctrl, log = self._step(cp, gains, task, sim, ctrl)
-            flag = log["skid"] if self.slip_metric == "skid" else log["slip"]
-            new = (jnp.abs(log["lateral_error"]), flag.astype(jnp.float32), log["speed"])
-            hit = hit | (jnp.abs(log["lateral_error"]) >= self.crash_distance)
-            return sim, ctrl, k + 1, tuple(a + b for a, b in zip(sums, new)), hit
-
         zero = jnp.zeros((), jnp.float32)
-        c0 = (state, ctrl0, jnp.int32(0), (zero, zero, zero), jnp.bool_(False))
-        sim, _, k, sums, hit = jax.lax.while_loop(cond, body, c0)
+        return SegmentCarry(state, ctrl0, jnp.int32(0), (zero, zero, zero), jnp.bool_(False), ctrl0[0] - 5)
+
+    def segment_running(self, c: SegmentCarry) -> jax.Array:
+        return (c.k < self.max_steps) & ~c.hit & (c.sim.idx - c.start < self.segment_length)
+
+    def segment_step(self, cp, gains, task: trk.Track, c: SegmentCarry) -> SegmentCarry:
+        sim, ctrl, log = self._step(cp, gains, task, c.sim, c.ctrl)
+        flag = log["skid"] if self.slip_metric == "skid" else log["slip"]
+        new = (jnp.abs(log["lateral_error"]), flag.astype(jnp.float32), log["speed"])
+        hit = c.hit | (jnp.abs(log["lateral_error"]) >= self.crash_distance)
+        return SegmentCarry(sim, ctrl, c.k + 1, tuple(a + b for a, b in zip(c.sums, new)), hit, c.start)
+
+    def segment_end(self, cp, task: trk.Track, c: SegmentCarry) -> Segment:
+        sim, start = c.sim, c.start
         finished = sim.idx - start >= self.segment_length
         px, py = dyn.hull_origin(cp, sim.car)
         sim = sim._replace(idx=trk.locate_on(task, px, py, sim.idx)[0])
-        driven = jnp.stack(sums) / jnp.maximum(k, 1).astype(jnp.float32)
+        driven = jnp.stack(c.sums) / jnp.maximum(c.k, 1).astype(jnp.float32)
         # A crash or a time-out stops the car short of the segment's end.  The waypoints it did
         # not cover are charged the worst case (lateral error = crash distance, always slipping,
         # speed 0), so a crash never looks like a good short segment to the model.
         progress = jnp.clip((sim.idx - start) / self.segment_length, 0.0, 1.0).astype(jnp.float32)
         worst = jnp.asarray([self.crash_distance, 1.0, 0.0], jnp.float32)
-        crashed = hit | ~finished
+        crashed = c.hit | ~finished
         metrics = jnp.where(crashed, progress * driven + (1.0 - progress) * worst, driven)
         metrics = jnp.append(metrics, (~crashed).astype(jnp.float32))
         ctx = Context(history=_history(sim), task=self.task_features(task, sim.idx))
         return Segment(metrics=metrics, context=ctx, state=sim, crashed=crashed)
+
+    def run_points(self, params, gains0, gains1, tasks: trk.Track, states: SimState, keys0=None, keys1=None,
+                   lanes: int = POOL_LANES, block: int = POOL_BLOCK) -> dict:
+        """Dataset points: per row j, ``run_initial`` with gains0[j], then ``run_segment`` with
+        gains1[j] from where it ended; the same numbers as vmapping the two, faster.
+
+        A vmapped while loop steps every car until the slowest has finished (segments take
+        ~60..1500 steps, so most lanes idle).  Here ``lanes`` cars drive at once; every
+        ``block`` steps, a lane whose segment has ended starts the next one: the measured
+        segment of the same point, or the first segment of the next point in the queue.
+        Leading axis J on every argument; returns dict(history (J, H, 6), task (J, T),
+        crashed (J,) of the first segment, metrics (J, M) of the second).
+        """
+        del keys0, keys1
+        n = params.shape[0]
+        n_lanes = min(lanes, n)
+        take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
+        begin = jax.vmap(self.segment_begin)
+        end = jax.vmap(self.segment_end)
+        step = jax.vmap(self.segment_step)
+        running = jax.vmap(self.segment_running)
+        where = lambda m, a, b: jax.tree.map(  # noqa: E731
+            lambda x, y: jnp.where(m.reshape(m.shape + (1,) * (x.ndim - 1)), x, y), a, b)
+        f32 = jnp.float32
+        out0 = dict(history=jnp.zeros((n, self.history_length, 6), f32), task=jnp.zeros((n, self.task_dim), f32),
+                    crashed=jnp.zeros((n,), bool), metrics=jnp.zeros((n, self.n_metrics), f32))
+
+        def load(job):  # lane inputs of points ``job`` (their first segment)
+            cp = jax.vmap(dyn.car_params)(params[job])
+            task = take(tasks, job)
+            return cp, task, jnp.asarray(gains0[job], f32), begin(cp, task, take(states, job))
+
+        job = jnp.arange(n_lanes, dtype=jnp.int32)
+        cp, task, gains, carry = load(job)
+        phase = jnp.zeros((n_lanes,), jnp.int32)  # 0 first segment, 1 measured segment, 2 idle
+        lane0 = (job, phase, cp, task, gains, carry, jnp.int32(n_lanes), out0)
+
+        def outer(lane):
+            job, phase, cp, task, gains, carry, queued, out = lane
+
+            def inner(c, _):
+                return where((phase < 2) & running(c), step(cp, gains, task, c), c), None
+
+            carry = jax.lax.scan(inner, carry, None, length=block)[0]
+            done = (phase < 2) & ~running(carry)
+            seg = end(cp, task, carry)
+            first, second = done & (phase == 0), done & (phase == 1)
+            drop = lambda m: jnp.where(m, job, n)  # noqa: E731  (index n: dropped)
+            out = dict(history=out["history"].at[drop(first)].set(seg.context.history, mode="drop"),
+                       task=out["task"].at[drop(first)].set(seg.context.task, mode="drop"),
+                       crashed=out["crashed"].at[drop(first)].set(seg.crashed, mode="drop"),
+                       metrics=out["metrics"].at[drop(second)].set(seg.metrics, mode="drop"))
+            # a finished first segment continues with the measured one from where it ended
+            carry = where(first, begin(cp, task, seg.state), carry)
+            gains = where(first, jnp.asarray(gains1[job], f32), gains)
+            # a finished measured segment takes the next queued point (or idles)
+            new_job = queued + jnp.cumsum(second.astype(jnp.int32)) - 1
+            refill = second & (new_job < n)
+            ncp, ntask, ngains, ncarry = load(jnp.where(refill, new_job, 0))
+            cp, task, gains, carry = (where(refill, a, b) for a, b in
+                                      ((ncp, cp), (ntask, task), (ngains, gains), (ncarry, carry)))
+            job = jnp.where(refill, new_job, job)
+            phase = jnp.where(first, 1, jnp.where(refill, 0, jnp.where(second, 2, phase)))
+            return job, phase, cp, task, gains, carry, queued + jnp.sum(second.astype(jnp.int32)), out
+
+        lane = jax.lax.while_loop(lambda lane: jnp.any(lane[1] < 2), outer, lane0)
+        return lane[-1]
 
 
 def make_system(**options) -> RaceCar:

@@ -216,6 +216,7 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
             continue
         results[name] = evaluate_method(cfg, root, name, method, params, tasks, test_fp, progress)
     title = f"{system.name}: {cfg.test_set} test set, {len(cfg.seeds)} seeds x {len(cfg.train_seeds)} training seeds"
+    write_provenance(cfg, root)
     if system.is_robot:
         write_robot_reports(cfg, root, system, results, params, title)
         for extra in cfg.extras if not only else ():
@@ -224,6 +225,26 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
     else:
         write_reports(cfg, root, system, results, title)
     return results
+
+
+def write_provenance(cfg: ExperimentConfig, root: Path) -> None:
+    """What made this folder's tables: the command, the commit, the config and the machine."""
+    import os
+    import platform
+    import subprocess
+
+    def git(*a):
+        try:
+            return subprocess.run(["git", *a], capture_output=True, text=True, timeout=10).stdout.strip()
+        except OSError:
+            return ""
+
+    (root / "provenance.json").write_text(json.dumps(dict(
+        command="python -m experiments.run " + " ".join(sys.argv[1:]), commit=git("rev-parse", "--short", "HEAD"),
+        dirty=bool(git("status", "--porcelain", "--untracked-files=no")),
+        config=f"experiments/configs.py::CONFIGS[{cfg.system!r}]", config_fingerprint=fingerprint(cfg),
+        machine=f"{platform.machine()}, {os.cpu_count()} CPU cores, JAX {jax.__version__} on "
+                f"{jax.default_backend()} ({jax.device_count()} device(s))"), indent=1))
 
 
 def write_robot_reports(cfg: ExperimentConfig, root: Path, system, results: dict, params, title: str) -> None:

@@ -1,6 +1,7 @@
 """Adapters: adapt_gains and the evaluation loop are the same functions; the reliability holes stay closed."""
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,7 +38,7 @@ def test_adapt_gains_in_a_python_loop_repeats_the_evaluation_episode():
     sim = first.state
     for t in range(n_trials):
         np.testing.assert_allclose(gains, ep.gains[0, 0, t], rtol=1e-6, atol=1e-7)
-        np.testing.assert_allclose(state.belief.mean, ep.weights[0, 0, t], rtol=1e-5, atol=1e-6)
+        chex.assert_trees_all_close(state.belief.mean, ep.weights[0, 0, t], rtol=1e-5, atol=1e-6)
         seg = system.run_segment(theta, gains, task, sim, k_seg[t])
         np.testing.assert_allclose(seg.metrics, ep.metrics[0, 0, t], rtol=1e-6)
         obs = Observation(gains, seg.metrics, seg.context)

@@ -12,8 +12,8 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 def test_readme_example_runs(tiny_branin, tmp_path):
     code = re.search(r"```python\n(.*?)```", README.read_text(), re.S).group(1)
     path = checkpoint.save_model(tmp_path / "model", tiny_branin["model"])
-    assert '"results/branin/model"' in code
-    code = code.replace('"results/branin/model"', repr(str(path)))
+    assert '"results/branin/models/seed_0/model"' in code
+    code = code.replace('"results/branin/models/seed_0/model"', repr(str(path)))
     scope = {}
     exec(compile(code, "README.md", "exec"), scope)
     system = tiny_branin["system"]

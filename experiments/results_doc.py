@@ -1,0 +1,51 @@
+"""``make report``: gather the tables under ``results/`` into ``docs/results.md``.
+
+Each system's section names the command, the commit and the config that made its tables
+(``results/<system>/provenance.json``, written by the eval stage) and the machine it ran on.
+
+    python -m experiments.results_doc [--results results] [--out docs/results.md]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+TABLES = ("table", "search", "loss_comparison", "mass_drop", "friction_sweep", "drifting_grip", "sensitivity")
+
+
+def section(folder: Path) -> str:
+    prov = json.loads((folder / "provenance.json").read_text()) if (folder / "provenance.json").exists() else {}
+    lines = [f"## {folder.name}", ""]
+    if prov:
+        dirty = " (with uncommitted changes)" if prov.get("dirty") else ""
+        lines += [f"Made by `{prov['command']}` at commit `{prov['commit']}`{dirty}, config `{prov['config']}` "
+                  f"(fingerprint `{prov['config_fingerprint']}`), on {prov['machine']}.", ""]
+    for name in TABLES:
+        md = folder / f"{name}.md"
+        if md.exists():
+            lines += [md.read_text().strip(), ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.results_doc", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--results", default="results")
+    ap.add_argument("--out", default="docs/results.md")
+    args = ap.parse_args(argv)
+    root = Path(args.results)
+    folders = sorted(p for p in root.glob("*") if (p / "table.md").exists())
+    if not folders:
+        print(f"error: no results/<system>/table.md under {root}; run `make eval SYSTEM=...` first")
+        return 2
+    head = ["# Results", "", "Written by `make report` from the tables under `results/`. Every section names the "
+            "command, commit and config that made it; rerun them to reproduce.", ""]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text("\n".join(head + [section(f) for f in folders]) + "\n")
+    print(f"[report] {len(folders)} system(s) -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

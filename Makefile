@@ -3,9 +3,10 @@ SYSTEM ?= branin
 PY := .venv/bin/python
 STAMP := .venv/.installed
 # N_TASKS=1500 runs a dataset size other than the config's (results/<system>_<N>tasks/)
-RUN := $(PY) -m experiments.run $(if $(N_TASKS),--n-tasks $(N_TASKS))
+# SEEDS=5 trains (and evaluates) five training seeds in one compiled program
+RUN_OPTS := $(if $(N_TASKS),--n-tasks $(N_TASKS)) $(if $(SEEDS),--seeds $(SEEDS))
 
-.PHONY: venv dataset train train-nll eval all smoke test test-slow bench clean
+.PHONY: venv dataset train train-nll eval all smoke test test-slow test-dist bench report clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv .venv
@@ -16,22 +17,22 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 dataset: $(STAMP)
-	$(RUN) dataset --system $(SYSTEM)
+	$(PY) -m experiments.run dataset --system $(SYSTEM) $(RUN_OPTS)
 
 train: $(STAMP)
-	$(RUN) train --system $(SYSTEM)
+	$(PY) -m experiments.run train --system $(SYSTEM) $(RUN_OPTS)
 
 train-nll: $(STAMP)
-	$(RUN) train-nll --system $(SYSTEM)
+	$(PY) -m experiments.run train-nll --system $(SYSTEM) $(RUN_OPTS)
 
 eval: $(STAMP)
-	$(RUN) eval --system $(SYSTEM)
+	$(PY) -m experiments.run eval --system $(SYSTEM) $(RUN_OPTS)
 
 all: $(STAMP)
-	$(RUN) all --system $(SYSTEM)
+	$(PY) -m experiments.run all --system $(SYSTEM) $(RUN_OPTS)
 
 smoke: $(STAMP)
-	$(RUN) all --system $(SYSTEM) --smoke --results results/smoke --fresh
+	$(PY) -m experiments.run all --system $(SYSTEM) --smoke --results results/smoke --fresh
 
 test: $(STAMP)
 	$(PY) -m pytest -q
@@ -39,8 +40,16 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
+# two local CPU processes (jax.distributed) against one, bit for bit
+test-dist: $(STAMP)
+	$(PY) -m pytest -q -m slow tests/test_distributed.py
+
 bench: $(STAMP)
 	$(PY) -m experiments.bench
+
+# docs/results.md from the tables under results/
+report: $(STAMP)
+	$(PY) -m experiments.results_doc
 
 clean:
 	rm -rf results

@@ -63,6 +63,7 @@ class OccamState:
     latent: jax.Array  # (L,) encoded history of the last proposal's context
     previous: jax.Array  # (K, G) ring buffer of previously run normalised gains
     previous_valid: jax.Array  # (K,) bool
+    previous_safe: jax.Array  # (K,) bool: those gains ran without a crash (the safe set's centres)
     n_previous: jax.Array  # () int32, gains written into the ring buffer so far
     replay_phi: jax.Array  # (R, B, M) features of past observations (for replay)
     replay_y: jax.Array  # (R, M)
@@ -98,6 +99,7 @@ class OccamAdapter:
             latent=latent,
             previous=jnp.zeros((K, c.gain_dim)),
             previous_valid=jnp.zeros((K,), bool),
+            previous_safe=jnp.zeros((K,), bool),
             n_previous=jnp.zeros((), jnp.int32),
             replay_phi=jnp.zeros((R, c.n_bases, c.n_metrics)),
             replay_y=jnp.zeros((R, c.n_metrics)),
@@ -113,8 +115,12 @@ class OccamAdapter:
     def propose(self, state: OccamState, context: Context, key):
         task, latent, _ = self.encode(state, context)
         beta = self.hyper.beta(state.trial)
+        anchors, anchor_ok = state.previous, state.previous_safe
+        if self.first_gains is not None:  # the warm-start gains are a safe-set centre too
+            anchors = jnp.concatenate([anchors, jnp.asarray(self.first_gains, anchors.dtype)[None]])
+            anchor_ok = jnp.concatenate([anchor_ok, jnp.ones((1,), bool)])
         gains, info = search(self.model, state.belief, task, latent, state.previous, state.previous_valid, beta,
-                             key, self.search, self.hyper)
+                             key, self.search, self.hyper, anchors, anchor_ok)
         if self.first_gains is not None:
             first = state.trial == 0
             g0 = jnp.asarray(self.first_gains, gains.dtype)
@@ -133,6 +139,7 @@ class OccamAdapter:
         y = m.scale_metrics(metrics_raw)
         phi = m.phi_unit(g, state.task, state.latent)
         ok = jnp.asarray(valid, bool) & gains_ok & _all_finite(y, phi)
+        survived = ok & self._survived(metrics_raw)
         y = jnp.where(jnp.isfinite(y), y, 0.0)
         phi = jnp.where(jnp.isfinite(phi), phi, 0.0)
         ok = ok & (innovation_distance(state.belief, phi, y, m.Q(), m.R()) <= self.innovation_gate)
@@ -148,11 +155,17 @@ class OccamAdapter:
             trial=state.trial + 1,
             previous=state.previous.at[slot].set(jnp.where(gains_ok, g, state.previous[slot])),
             previous_valid=state.previous_valid.at[slot].set(state.previous_valid[slot] | gains_ok),
+            previous_safe=state.previous_safe.at[slot].set(jnp.where(gains_ok, survived, state.previous_safe[slot])),
             n_previous=state.n_previous + gains_ok.astype(jnp.int32),
             replay_phi=state.replay_phi.at[r_slot].set(jnp.where(ok, phi, state.replay_phi[r_slot])),
             replay_y=state.replay_y.at[r_slot].set(jnp.where(ok, y, state.replay_y[r_slot])),
             replay_valid=state.replay_valid.at[r_slot].set(state.replay_valid[r_slot] | ok),
         )
+
+    def _survived(self, metrics_raw):
+        """() bool: the interval ended without a crash (the survival metric, when the system has one)."""
+        k = self.model.config.survival_metric
+        return jnp.asarray(True) if k is None else metrics_raw[k] >= 0.5
 
     def _replay(self, belief, state: OccamState, key):
         """Extra Kalman steps on random *past* observations (before this one)."""

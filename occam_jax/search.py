@@ -11,6 +11,11 @@ predicted survival probability, lower-bounded by ``survival_kappa`` posterior st
 deviations, is at least ``min_survival`` are eligible; when none is, the candidate with the
 highest lower bound is chosen (``fallback`` in the info).
 
+Safe set (``trust_radius < 1``): the uniform candidates are drawn inside L-inf balls of that
+radius around gains already run without a crash (and the warm-start gains), so the explored set
+starts at known-safe gains and grows with every safe observation; with no safe gains yet they
+cover the whole box.
+
 Candidates are ``n_samples`` uniform draws plus the previous optima and jittered copies of them
 (a fixed-size ring buffer keeps shapes static).  Optionally the best ``refine_top_k`` candidates
 are refined by projected gradient ascent on the same score through the differentiable model.
@@ -31,7 +36,7 @@ from flax import struct
 from occam_jax.filter import Belief
 from occam_jax.model import OccamModel
 
-_HYPER_FIELDS = ("beta0", "beta_step", "survival_weight", "min_survival", "survival_kappa")
+_HYPER_FIELDS = ("beta0", "beta_step", "survival_weight", "min_survival", "survival_kappa", "trust_radius")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +53,7 @@ class SearchConfig:
     survival_weight: float = 0.0  # reward units per unit of survival probability (robots)
     min_survival: float = 0.0  # safe mode: chance-constraint threshold on P(survive); 0 = off
     survival_kappa: float = 0.0  # safe mode: posterior stds subtracted from P(survive)
+    trust_radius: float = 1.0  # safe set: uniform candidates within this L-inf radius of gains run safely; 1 = off
 
     def __post_init__(self):
         if self.n_samples < 1 or self.n_previous < 1:
@@ -55,6 +61,8 @@ class SearchConfig:
                              f"{self.n_previous}")
         if not 0.0 <= self.min_survival <= 1.0:
             raise ValueError(f"min_survival must lie in [0, 1], got {self.min_survival}")
+        if not 0.0 < self.trust_radius <= 1.0:
+            raise ValueError(f"trust_radius must lie in (0, 1], got {self.trust_radius}")
 
     @property
     def n_candidates(self) -> int:
@@ -64,8 +72,9 @@ class SearchConfig:
         return SearchHyper(**{k: jnp.asarray(getattr(self, k), jnp.float32) for k in _HYPER_FIELDS})
 
     def static(self) -> "SearchConfig":
-        """The same sizes with the traced numbers zeroed (one jit cache entry per size setting)."""
-        return dataclasses.replace(self, **{k: 0.0 for k in _HYPER_FIELDS})
+        """The same sizes with the traced numbers at their defaults (one jit cache entry per size setting)."""
+        defaults = {f.name: f.default for f in dataclasses.fields(self) if f.name in _HYPER_FIELDS}
+        return dataclasses.replace(self, **defaults)
 
 
 @struct.dataclass
@@ -77,6 +86,7 @@ class SearchHyper:
     survival_weight: jax.Array
     min_survival: jax.Array
     survival_kappa: jax.Array
+    trust_radius: jax.Array
 
     def beta(self, trial):
         return self.beta0 + self.beta_step * jnp.asarray(trial, jnp.float32)
@@ -151,10 +161,25 @@ def _score(model, belief, task, latent, beta, gains_unit, hyper: SearchHyper):
     return o_mean + beta * o_std, mean, std, p_low, p
 
 
-def candidates(key, gain_dim: int, previous, previous_valid, cfg: SearchConfig):
-    """Uniform samples + previous optima + jittered copies: ((N, G), valid (N,))."""
+def safe_samples(key, n: int, anchors, anchor_ok, radius):
+    """``n`` points (n, G): each uniform in the L-inf ball of ``radius`` around a random valid anchor
+    (anchors (K, G), anchor_ok (K,)), clipped to [0, 1]; uniform in the box when no anchor is valid."""
+    k_a, k_u = jax.random.split(key)
+    logits = jnp.where(anchor_ok, 0.0, -jnp.inf)
+    idx = jax.random.categorical(k_a, jnp.where(jnp.any(anchor_ok), logits, 0.0), shape=(n,))
+    u = jax.random.uniform(k_u, (n, anchors.shape[-1]))
+    local = jnp.clip(anchors[idx] + radius * (2.0 * u - 1.0), 0.0, 1.0)
+    return jnp.where(jnp.any(anchor_ok) & (radius < 1.0), local, u)
+
+
+def candidates(key, gain_dim: int, previous, previous_valid, cfg: SearchConfig, safe_anchors=None, safe_ok=None,
+               radius=1.0):
+    """Uniform (or safe-set) samples + previous optima + jittered copies: ((N, G), valid (N,))."""
     k_u, k_j = jax.random.split(key)
-    uniform = jax.random.uniform(k_u, (cfg.n_samples, gain_dim))
+    if safe_anchors is None:
+        uniform = jax.random.uniform(k_u, (cfg.n_samples, gain_dim))
+    else:
+        uniform = safe_samples(k_u, cfg.n_samples, safe_anchors, safe_ok, radius)
     jitter = previous[:, None, :] + cfg.jitter_std * jax.random.normal(k_j, (cfg.n_previous, cfg.n_jitter, gain_dim))
     jitter = jnp.clip(jitter, 0.0, 1.0).reshape(-1, gain_dim)
     pts = jnp.concatenate([uniform, previous, jitter], 0)
@@ -196,10 +221,15 @@ def select(score, valid, p_low, min_survival):
 
 
 def search(model: OccamModel, belief: Belief, task, latent, previous, previous_valid, beta, key,
-           cfg: SearchConfig, hyper: SearchHyper | None = None):
-    """Best normalised gains (G,) for one encoded context; returns (gains, AdaptInfo)."""
+           cfg: SearchConfig, hyper: SearchHyper | None = None, safe_anchors=None, safe_ok=None):
+    """Best normalised gains (G,) for one encoded context; returns (gains, AdaptInfo).
+
+    ``safe_anchors`` (K, G) / ``safe_ok`` (K,): gains known to have run without a crash (the safe set's
+    centres, used when ``hyper.trust_radius < 1``).
+    """
     hyper = cfg.hyper() if hyper is None else hyper
-    pts, valid = candidates(key, model.config.gain_dim, previous, previous_valid, cfg)
+    pts, valid = candidates(key, model.config.gain_dim, previous, previous_valid, cfg, safe_anchors, safe_ok,
+                            hyper.trust_radius)
     score, mean, std, p_low, p = _score(model, belief, task, latent, beta, pts, hyper)
     if cfg.refine_top_k > 0:
         _, top = jax.lax.top_k(jnp.where(valid, score, -jnp.inf), cfg.refine_top_k)

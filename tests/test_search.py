@@ -71,3 +71,86 @@ def test_survival_weight_without_a_survival_metric_is_an_error():
         check_survival(model, SearchConfig(survival_weight=1.0))
     with pytest.raises(ValueError, match="survival metric"):
         check_survival(model, SearchConfig(min_survival=0.9))
+
+
+def test_chance_constraint_picks_the_best_eligible_candidate_or_the_safest():
+    score = jnp.asarray([5.0, 4.0, 3.0, 2.0, 9.0])
+    p_low = jnp.asarray([0.2, 0.95, 0.91, 0.99, 0.5])
+    valid = jnp.asarray([True, True, True, True, False])
+    best, fallback = select(score, valid, p_low, 0.9)
+    assert int(best) == 1 and not bool(fallback)  # 0 scores higher but is unsafe; 4 is not a candidate
+    best, fallback = select(score, valid, p_low, 0.999)  # nobody is safe enough: the safest valid one
+    assert int(best) == 3 and bool(fallback)
+    best, fallback = select(score, valid, p_low, 0.0)  # off: the plain argmax over valid candidates
+    assert int(best) == 0 and not bool(fallback)
+
+
+def test_search_never_returns_a_candidate_below_the_survival_threshold():
+    model, belief = _model(), _belief(jax.random.PRNGKey(7))
+    cfg = SearchConfig(n_samples=512, n_previous=1, n_jitter=0, min_survival=0.6, survival_kappa=0.5)
+    prev, prev_ok = jnp.zeros((1, G)), jnp.zeros(1, bool)
+    for k in range(5):
+        g, info = search(model, belief, jnp.zeros(0), jnp.zeros(0), prev, prev_ok, 0.3, jax.random.PRNGKey(k), cfg)
+        pts, valid = candidates(jax.random.PRNGKey(k), G, prev, prev_ok, cfg)
+        pts, valid = np.asarray(pts), np.asarray(valid)
+        pts = pts[valid]
+        phi = model.phi_unit(pts, jnp.zeros(0), jnp.zeros(0))
+        e = np.eye(3)[2]
+        m = np.einsum("nbm,m,b->n", phi, e, belief.mean)
+        v = np.einsum("nbm,m->nb", phi, e)
+        s = np.sqrt(np.einsum("nb,bc,nc->n", v, belief.cov, v))
+        sd, mu = float(model.scalers.metric_std[2]), float(model.scalers.metric_mean[2])
+        p_low = np.clip(m * sd + mu - 0.5 * s * sd, 0, 1)  # the lower bound, written out
+        chosen = int(np.argmin(np.abs(pts - g).sum(-1)))
+        if (p_low >= 0.6).any():
+            assert p_low[chosen] >= 0.6 - 1e-5 and not bool(info.fallback)
+        else:
+            assert bool(info.fallback) and np.isclose(p_low[chosen], p_low.max(), atol=1e-5)
+
+
+def test_safe_set_samples_stay_within_the_radius_of_a_safe_anchor():
+    from occam_jax.search import safe_samples
+
+    anchors = jnp.asarray([[0.1, 0.1], [0.8, 0.5], [0.5, 0.5]])
+    ok = jnp.asarray([True, True, False])
+    pts = safe_samples(jax.random.PRNGKey(0), 2000, anchors, ok, 0.05)
+    dist = np.abs(np.asarray(pts)[:, None, :] - np.asarray(anchors)[None, :2, :]).max(-1).min(-1)
+    assert np.all(dist <= 0.05 + 1e-6)
+    near = np.abs(np.asarray(pts)[:, None, :] - np.asarray(anchors)[None, :2, :]).max(-1).argmin(-1)
+    assert 0.4 < near.mean() < 0.6  # both safe anchors are used
+    free = safe_samples(jax.random.PRNGKey(0), 2000, anchors, jnp.zeros(3, bool), 0.05)  # none safe yet
+    assert np.asarray(free).std(0).min() > 0.25  # uniform over the box
+
+
+def test_the_safe_set_grows_only_from_gains_that_ran_without_a_crash():
+    """Toy robot: crashes when g > 0.6.  Every proposal lies within the trust radius of the warm-start
+    gains or of gains that ran safely before it; crashed gains never become centres."""
+    import dataclasses as dc
+
+    from occam_jax import adapters
+    from occam_jax.evaluate import evaluate
+    from occam_jax.model import init_model
+    from toys import SCALERS, SYSTEM, CountingSystem
+
+    @dc.dataclass(frozen=True)
+    class Cliff(CountingSystem):
+        def run_segment(self, params, gains, task, state, key):
+            seg = super().run_segment(params, gains, task, state, key)
+            return seg._replace(crashed=gains[0] > 0.6)
+
+    system = Cliff(**{f.name: getattr(SYSTEM, f.name) for f in dc.fields(SYSTEM)})
+    cfg = ModelConfig.for_system(system, hidden=(8,), n_bases=3, encoder_hidden=(4,), latent_dim=2)
+    model = init_model(cfg, SCALERS, jax.random.PRNGKey(0))
+    radius = 0.08
+    ad = adapters.occam(model, SearchConfig(n_samples=64, n_previous=16, n_jitter=0, beta0=2.0, trust_radius=radius),
+                        first_gains=jnp.asarray([0.2]))
+    ep = evaluate(system, ad, np.full((4, 1), 0.5, np.float32), jnp.zeros((4, 0)), [0, 1], 12, progress=False)
+    g = ep.gains[..., 0]  # (R, S, T)
+    for run in g.reshape(-1, g.shape[-1]):
+        safe = [0.2]
+        for gi in run:
+            assert min(abs(gi - c) for c in safe) <= radius + 1e-6
+            if gi <= 0.6:
+                safe.append(gi)
+            else:
+                break  # the run crashed: nothing after it is observed

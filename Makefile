@@ -6,7 +6,7 @@ STAMP := .venv/.installed
 # SEEDS=5 trains (and evaluates) five training seeds in one compiled program
 RUN_OPTS := $(if $(N_TASKS),--n-tasks $(N_TASKS)) $(if $(SEEDS),--seeds $(SEEDS))
 
-.PHONY: venv dataset train train-nll eval all smoke test test-slow test-dist bench report clean
+.PHONY: venv dataset train train-nll eval all smoke test test-slow test-dist bench report sweep clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv .venv
@@ -30,6 +30,10 @@ eval: $(STAMP)
 
 all: $(STAMP)
 	$(PY) -m experiments.run all --system $(SYSTEM) $(RUN_OPTS)
+
+# SWEEP="--param friction_limit=200:500:32" sweeps parameters with the trained model (python -m experiments.sweep -h)
+sweep: $(STAMP)
+	$(PY) -m experiments.sweep --system $(SYSTEM) $(if $(N_TASKS),--n-tasks $(N_TASKS)) $(SWEEP)
 
 smoke: $(STAMP)
 	$(PY) -m experiments.run all --system $(SYSTEM) --smoke --results results/smoke --fresh

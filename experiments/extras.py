@@ -1,9 +1,11 @@
 """System-specific extra experiments run after the main evaluation.
 
 * ``mass_drop`` (quadrotor, supp. Fig. 7 in simulation): a 5 g mass on the nominal Crazyflie,
-  from the start or added half-way; position error per segment for Nominal, L1 and OCCAM.
+  from the start or added half-way; position error per segment for Nominal, L1 and OCCAM (both
+  scenarios in one evaluation per method, :func:`experiments.sweep.evaluate_points`).
 * ``friction_sweep`` (race car, supp. Fig. 5): friction limit from 200 to 500 at nominal size and
-  power on 3 tracks, one vmapped call; OCCAM's final adapted gains against friction.
+  power on 3 tracks, a 1-D sweep (:func:`experiments.sweep.run_sweep`); OCCAM's final adapted gains
+  against friction.
 * ``drifting_grip`` (race car): the friction limit drifts over the laps (500, 480, 440, 380, 320,
   280, 500, 500); reward per segment for OCCAM, context-only and Nominal.
 """
@@ -14,8 +16,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from experiments import report
+from experiments import report, sweep
 from occam_jax.evaluate import evaluate
+
 
 def run(name: str, cfg, root: Path, system, methods: dict, progress: bool = True) -> None:
     """``methods``: name -> (adapter, the system it runs on)."""
@@ -26,34 +29,35 @@ def run(name: str, cfg, root: Path, system, methods: dict, progress: bool = True
 
 def mass_drop(cfg, root: Path, system, methods: dict, progress: bool = True,
               n_trials: int = 10, added: float = 0.005) -> None:
-    from sims.quadrotor.params import NOMINAL
-
+    """Two scenarios (the 5 g from the start; added half-way) as two points of one sweep evaluation
+    per method, the second with a parameter schedule."""
     task = jax.tree.map(lambda x: np.asarray(x)[:1], system.test_tasks())
-    base = np.asarray(NOMINAL, np.float32)
+    base = sweep.parse_base(None, system).astype(np.float32)
     heavy = base.copy()
-    heavy[0] += added
+    heavy[system.params.names.index("mass")] += added
     half = n_trials // 2
-    scenarios = {
-        "5 g from the start": (heavy, np.repeat(heavy[None], n_trials, 0)),
-        "5 g added half-way": (base, np.concatenate([np.repeat(base[None], half, 0),
-                                                     np.repeat(heavy[None], n_trials - half, 0)])),
-    }
+    labels = ("5 g from the start", "5 g added half-way")
+    starts = np.stack([heavy, base])
+    schedules = np.stack([np.repeat(heavy[None], n_trials, 0),
+                          np.concatenate([np.repeat(base[None], half, 0), np.repeat(heavy[None], n_trials - half, 0)])])
+    names = ("Nominal", "L1-adaptive", "OCCAM")
+    eps = {name: sweep.evaluate_points(sweep.MethodSpec(*methods[name]), starts, task, list(cfg.seeds[:3]),
+                                       n_trials, schedules=schedules, progress=progress, desc=f"mass drop: {name}")[0]
+           for name in names}
     plt = report._plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
     rows = []
-    for ax, (label, (start, schedule)) in zip(axes, scenarios.items()):
-        for name in ("Nominal", "L1-adaptive", "OCCAM"):
-            adapter, method_system = methods[name]
-            ep = evaluate(method_system, adapter, start[None], task, list(cfg.seeds[:3]), n_trials,
-                          progress=progress, desc=f"mass drop: {name}", param_schedules=schedule[None])
-            ok = ep.alive & ~ep.crashed
-            err = np.where(ok, ep.metrics[..., 0], np.nan)[0]  # (S, T)
-            t = cfg.x_per_trial * np.arange(1, n_trials + 1)
+    t = cfg.x_per_trial * np.arange(1, n_trials + 1)
+    for i, (ax, label) in enumerate(zip(axes, labels)):
+        for name in names:
+            ep = eps[name]
+            ok = ep.alive[i] & ~ep.crashed[i]
+            err = np.where(ok, ep.metrics[i, ..., 0], np.nan)  # (S, T)
             with np.errstate(all="ignore"):
                 ax.plot(t, np.nanmean(err, 0), marker="o", label=name)
                 rows.append(dict(scenario=label, method=name,
                                  **{"mean pos. error, last 3 segments (m)": f"{np.nanmean(err[:, -3:]):.3f}",
-                                    "crash %": f"{100 * ep.crashed.any(-1).mean():.0f}"}))
+                                    "crash %": f"{100 * ep.crashed[i].any(-1).mean():.0f}"}))
         if label.endswith("half-way"):
             ax.axvline(cfg.x_per_trial * half, color="k", ls="--", lw=0.8)
         ax.set_title(label)
@@ -75,30 +79,18 @@ def _car_tracks(system, n: int):
 
 
 def friction_sweep(cfg, root: Path, system, methods: dict, progress: bool = True) -> None:
-    from occam_jax.system import cross
-    from sims.racecar import NOMINAL_PARAMS
-
-    base = np.asarray(NOMINAL_PARAMS, np.float32)
-    params = np.stack([np.concatenate([base[:2], [mu]]).astype(np.float32) for mu in SWEPT_FRICTION])
-    p, tasks = cross(params, _car_tracks(system, 3))
-    adapter, method_system = methods["OCCAM"]
-    ep = evaluate(method_system, adapter, p, tasks, list(cfg.seeds), cfg.n_trials, progress=progress,
-                  desc="friction sweep")
-    final = ep.gains[:, :, -1, :].reshape(len(SWEPT_FRICTION), -1, system.n_gains)  # (F, tracks*seeds, G)
-    ok = (~ep.crashed.any(-1)).reshape(len(SWEPT_FRICTION), -1)
-    mean = np.stack([final[i][ok[i]].mean(0) if ok[i].any() else np.full(system.n_gains, np.nan)
-                     for i in range(len(SWEPT_FRICTION))])
-    plt = report._plt()
-    fig, axes = plt.subplots(2, 3, figsize=(11, 6))
-    for j, ax in enumerate(axes.reshape(-1)[: system.n_gains]):
-        ax.plot(SWEPT_FRICTION, mean[:, j], marker="o")
-        ax.axvspan(*system.params.train.low[2:3], *system.params.train.high[2:3], alpha=0.1, color="g")
-        ax.set_title(system.gain_names[j])
-        ax.set_xlabel("friction limit")
-    fig.suptitle("race car: OCCAM's final gains vs friction (shaded: training range)")
-    fig.tight_layout()
-    fig.savefig(root / "friction_sweep.png", dpi=120)
-    plt.close(fig)
+    """The sweep command's engine on the friction values of supp. Fig. 5, 3 tracks, OCCAM only; the
+    full sweep output also goes to ``sweeps/friction_sweep/``."""
+    axis = sweep.Axis("friction_limit", (system.params.names.index("friction_limit"),), SWEPT_FRICTION)
+    res = sweep.run_sweep(system, [axis], sweep.parse_base(None, system), _car_tracks(system, 3), [0, 1, 2], list(cfg.seeds),
+                          cfg.n_trials, {"OCCAM": sweep.MethodSpec(*methods["OCCAM"])}, cfg.last_k,
+                          progress=progress)
+    sweep.write_reports(res, root / "sweeps" / "friction_sweep")
+    sweep.plot_gains(res, 0, root / "friction_sweep.png",
+                     "race car: OCCAM's final gains vs friction (dashed: nominal, shaded: training range)")
+    r = res.runs["OCCAM"]
+    mean = sweep.point_stats(r)[3]
+    ok = (r["launched"] & ~r["crashed"]).reshape(len(SWEPT_FRICTION), -1)
     rows = [dict(friction=mu, **{g: f"{mean[i, j]:.3g}" for j, g in enumerate(system.gain_names)},
                  **{"runs without crash": int(ok[i].sum())}) for i, mu in enumerate(SWEPT_FRICTION)]
     print(report.write_table(rows, root / "friction_sweep", "race car: final adapted gains vs friction (supp. Fig. 5)"))

@@ -389,7 +389,7 @@ def write_runs_csv(res: SweepResult, path: Path) -> int:
     return n
 
 
-def _point_stats(r: dict):
+def point_stats(r: dict):
     """Per point (N,): mean/std reward and crash fraction over launched runs; mean final gains (N, G)
     over launched runs without a crash."""
     N = r["reward"].shape[0]
@@ -408,7 +408,7 @@ def _point_stats(r: dict):
 
 
 def summary_rows(res: SweepResult) -> list[dict]:
-    stats = {name: _point_stats(r) for name, r in res.runs.items()}
+    stats = {name: point_stats(r) for name, r in res.runs.items()}
     first = next(iter(res.runs.values()))
     rows = []
     for i in range(len(res.points)):
@@ -599,7 +599,7 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="fixed values for unswept parameters (default: the system's nominal parameters)")
     p.add_argument("--tasks", default=None, help="task indices: 'all' (default: the system's test tasks), "
                                                  "'0:3' or '0,2,5' (benchmarks: random tasks, default 0)")
-    p.add_argument("--seeds", default=None, help="evaluation seeds, '0,1,2' or '0:3' (default: the config's)")
+    p.add_argument("--eval-seeds", default=None, help="evaluation seeds, '0,1,2' or '0:3' (default: the config's)")
     p.add_argument("--trials", type=int, default=None, help="trials per run (default: the config's)")
     p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                    help="comma-separated: OCCAM, OCCAM (context-only), OCCAM (no-meta), OCCAM + refine, Nominal, "
@@ -704,7 +704,7 @@ def _run(args) -> int:
         print(w, file=sys.stderr)
     if args.train_seed is not None:
         cfg = cfg.scaled(train_seeds=(args.train_seed,))
-    seeds = parse_indices(args.seeds, "seeds") if args.seeds else list(cfg.seeds)
+    seeds = parse_indices(args.eval_seeds, "eval-seeds") if args.eval_seeds else list(cfg.seeds)
     n_trials = cfg.n_trials if args.trials is None else args.trials
     if n_trials < 1:
         raise SweepError(f"--trials must be >= 1, got {n_trials}")

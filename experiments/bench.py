@@ -1,8 +1,14 @@
 """`make bench`: speed of every hot path, printed as a table and written to results/bench.json.
 
 Each timing is the median of several calls after two warm-up calls (compile time is reported
-separately).  Targets (2-core CPU) from the core issue: a 1500-task phase-2 epoch < 2 s, one
-adapt_gains call with 10,000 candidates < 5 ms, 1,024 robots x 2,048 candidates < 0.5 s.
+separately).  The bench is a list of named entries (``BENCHES``); ``--only NAME`` runs some of
+them.  Batch sizes follow the backend JAX finds (``SIZES``: e.g. 8,192 robots on a GPU), and
+the JSON records the devices, the backend and the sizes used.  An entry that fails is reported
+in the table and the JSON and makes the exit status 1; the others still run.
+
+Targets (2-core CPU): a 1500-task phase-2 epoch < 2 s, one adapt_gains call with 10,000
+candidates < 5 ms, 1,024 robots x 2,048 candidates < 0.5 s, the race car's 1500 x 64 dataset
+< 120 s.
 """
 from __future__ import annotations
 
@@ -12,6 +18,7 @@ import json
 import os
 import platform
 import time
+import traceback
 from pathlib import Path
 
 import jax
@@ -25,6 +32,25 @@ from occam_jax.model import ModelConfig, fit_scalers, init_model, reset_priors
 from occam_jax.search import SearchConfig
 from occam_jax.train import make_run_epochs, prepare, trainable
 from sims import get_system
+
+# batch sizes per backend; "robots" = robots adapted at once, "sim_robots" = simulator batch,
+# "racecar_tasks" = tasks of the race-car dataset actually generated (the 1500-task time is
+# extrapolated from them on CPU)
+SIZES = {
+    "cpu": dict(dataset_tasks=1500, robots=1024, sim_robots=dict(racecar=1024, quadrotor=1024, quadruped=64),
+                racecar_tasks=50),
+    "gpu": dict(dataset_tasks=1500, robots=8192, sim_robots=dict(racecar=8192, quadrotor=8192, quadruped=8192),
+                racecar_tasks=1500),
+}
+SIZES["tpu"] = SIZES["gpu"]
+
+TARGETS = {"branin.phase2_epoch_s": 2.0, "hartmann.phase2_epoch_s": 2.0, "branin.adapt_gains_10000_ms": 5.0,
+           "hartmann.adapt_gains_10000_ms": 5.0, "branin.adapt_1024x2048_s": 0.5, "hartmann.adapt_1024x2048_s": 0.5,
+           "racecar.dataset_1500x64_s": 120.0}
+
+
+def sizes() -> dict:
+    return SIZES.get(jax.default_backend(), SIZES["cpu"])
 
 
 def timeit(fn, repeats: int = 5) -> tuple[float, float]:
@@ -41,19 +67,49 @@ def timeit(fn, repeats: int = 5) -> tuple[float, float]:
     return first, float(np.median(times))
 
 
-def bench_dataset(name: str, n_tasks: int = 1500, points: int = 64) -> dict:
+def bench_dataset(name: str, n_tasks: int | None = None, points: int = 64) -> dict:
     system = get_system(name)
+    n_tasks = n_tasks or sizes()["dataset_tasks"]
     gen = dataset.make_task_generator(system, points)
-    keys = jax.random.split(jax.random.PRNGKey(0), n_tasks)
+    keys = dataset.task_keys(0, 0, n_tasks)
     first, t = timeit(lambda: gen(keys), repeats=3)
     return {f"{name}.dataset_points_per_s": n_tasks * points / t, f"{name}.dataset_full_s": t,
             f"{name}.dataset_compile_s": first - t}
 
 
+def bench_racecar_dataset(points: int = 64, baseline: bool = False) -> dict:
+    """The race car's dataset program (pooled lanes, ``RaceCar.run_points``) on ``racecar_tasks``
+    tasks, extrapolated to 1500 tasks; with ``baseline`` also the plain vmapped recipe."""
+    system = get_system("racecar")
+    n = sizes()["racecar_tasks"]
+    keys = dataset.task_keys(0, 0, n)
+    out = {"racecar.dataset_tasks_timed": n}
+    programs = [("", dataset.make_task_generator(system, points))]
+    if baseline:
+        programs.append(("_vmapped", jax.jit(dataset.make_points(_WithoutRunPoints(system), points))))
+    for tag, gen in programs:
+        first, t = timeit(lambda: gen(keys), repeats=1)
+        out[f"racecar.dataset{tag}_1500x64_s"] = t * 1500 / n
+        out[f"racecar.dataset{tag}_compile_s"] = first - t
+    return out
+
+
+class _WithoutRunPoints:
+    """A system seen without its ``run_points`` (the plain vmapped dataset recipe)."""
+
+    def __init__(self, system):
+        self._system = system
+
+    def __getattr__(self, name):
+        if name == "run_points":
+            raise AttributeError(name)
+        return getattr(self._system, name)
+
+
 def _model(name: str, n_tasks: int = 1500, points: int = 64):
     cfg = get_config(name)
     system = get_system(name)
-    data = dataset.make_task_generator(system, points)(jax.random.split(jax.random.PRNGKey(0), n_tasks))
+    data = dataset.make_task_generator(system, points)(dataset.task_keys(0, 0, n_tasks))
     data = jax.tree.map(np.asarray, data)
     scalers = fit_scalers(system, system.invert(jnp.asarray(data["metrics"])), data["history"], data["task"])
     model = init_model(ModelConfig.for_system(system, **cfg.model_sizes()), scalers, jax.random.PRNGKey(0))
@@ -61,7 +117,7 @@ def _model(name: str, n_tasks: int = 1500, points: int = 64):
 
 
 def bench_phase2(name: str) -> dict:
-    cfg, system, data, model = _model(name)
+    cfg, system, data, model = _model(name, n_tasks=sizes()["dataset_tasks"])
     train = prepare(system, data, model.scalers)
     model = reset_priors(model)
     opt = __import__("optax").adam(cfg.train.phase2_lr)
@@ -85,7 +141,7 @@ def bench_adapt(name: str) -> dict:
         first, t = timeit(lambda: occam_jax.adapt_gains(model, state, obs, key, cfg)[0], repeats=50)
         out[f"{name}.adapt_gains_{n}_ms"] = 1e3 * t
         out[f"{name}.adapt_gains_{n}_compile_s"] = first - t
-    n_robots = 1024
+    n_robots = sizes()["robots"]
     cfg = occam_jax.AdaptConfig(search=SearchConfig(n_samples=2048))
     state = occam_jax.init_adapt_state(model, config=cfg)
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_robots,) + x.shape), state)
@@ -93,8 +149,34 @@ def bench_adapt(name: str) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(1), n_robots)
     batched = jax.jit(jax.vmap(lambda s, o, k: occam_jax.adapt_gains(model, s, o, k, cfg)[0]))
     first, t = timeit(lambda: batched(states, obss, keys), repeats=3)
-    out[f"{name}.adapt_1024x2048_s"] = t
-    out[f"{name}.adapt_1024_robots_per_s"] = n_robots / t
+    out[f"{name}.adapt_{n_robots}x2048_s"] = t
+    out[f"{name}.adapt_{n_robots}_robots_per_s"] = n_robots / t
+    return out
+
+
+def bench_adapt_parts(name: str) -> dict:
+    """Where the batched adapt_gains time goes: candidate draws, the basis network alone, and
+    network + predictive moments (the score), each vmapped over ``robots`` x 2,048 candidates."""
+    from occam_jax import search
+
+    _, system, _, model = _model(name, n_tasks=20, points=8)
+    sc = SearchConfig(n_samples=2048)
+    n_robots = sizes()["robots"]
+    g = model.config.gain_dim
+    empty = jnp.zeros((0,))
+    prev, prev_ok = jnp.zeros((sc.n_previous, g)), jnp.zeros((sc.n_previous,), bool)
+    keys = jax.random.split(jax.random.PRNGKey(1), n_robots)
+    state = occam_jax.init_adapt_state(model, config=occam_jax.AdaptConfig(search=sc))
+    beliefs = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_robots,) + x.shape), state.belief)
+    hyper = sc.hyper()
+    cand = jax.jit(jax.vmap(lambda k: search.candidates(k, g, prev, prev_ok, sc)[0]))
+    pts = cand(keys)
+    phi = jax.jit(jax.vmap(lambda p: model.phi_unit(p, empty, empty)))
+    score = jax.jit(jax.vmap(lambda b, p: search._score(model, b, empty, empty, 0.0, p, hyper)[0]))
+    out = {}
+    for label, f in (("candidates", lambda: cand(keys)), ("network", lambda: phi(pts)),
+                     ("score", lambda: score(beliefs, pts))):
+        out[f"{name}.adapt_{n_robots}x2048_{label}_s"] = timeit(f, repeats=3)[1]
     return out
 
 
@@ -109,38 +191,70 @@ def bench_sims() -> dict:
             continue
         for kw in variants:
             tag = name + "".join(f".{v}" for v in kw.values())
-            out.update({f"{tag}.{k}": v for k, v in mod.bench(**kw).items()})
+            res = mod.bench(n_robots=sizes()["sim_robots"][name], **kw)
+            out.update({f"{tag}.{k}": v for k, v in res.items()})
     return out
+
+
+# (name, function) pairs run in order; a function returns {measure: value}
+BENCHES = [
+    ("branin.dataset", lambda a: bench_dataset("branin")),
+    ("branin.phase2", lambda a: bench_phase2("branin")),
+    ("branin.adapt", lambda a: bench_adapt("branin")),
+    ("branin.adapt_parts", lambda a: bench_adapt_parts("branin")),
+    ("hartmann.dataset", lambda a: bench_dataset("hartmann")),
+    ("hartmann.phase2", lambda a: bench_phase2("hartmann")),
+    ("hartmann.adapt", lambda a: bench_adapt("hartmann")),
+    ("hartmann.adapt_parts", lambda a: bench_adapt_parts("hartmann")),
+    ("racecar.dataset", lambda a: bench_racecar_dataset(baseline=a.baselines)),
+    ("sims", lambda a: {} if a.skip_sims else bench_sims()),
+]
+
+
+def machine() -> dict:
+    devs = jax.devices()
+    return dict(machine=f"{platform.machine()} cores={os.cpu_count()}", backend=jax.default_backend(),
+                devices=[str(d) for d in devs], device_kind=devs[0].device_kind, device_count=len(devs),
+                process_count=jax.process_count(), jax=jax.__version__, sizes=sizes())
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.bench")
     ap.add_argument("--out", default="results/bench.json")
     ap.add_argument("--skip-sims", action="store_true", help="only the method's hot paths")
+    ap.add_argument("--only", nargs="+", metavar="NAME",
+                    help=f"run only these entries (prefixes allowed): {', '.join(n for n, _ in BENCHES)}")
+    ap.add_argument("--baselines", action="store_true",
+                    help="also time the slower reference programs (the race car's plain vmapped dataset recipe)")
     args = ap.parse_args(argv)
-    res = dict(machine=f"{platform.machine()} cores={os.cpu_count()} backend={jax.default_backend()}",
-               jax=jax.__version__, load_average_at_start=f"{os.getloadavg()[0]:.2f}")
-    for name in ("branin", "hartmann"):
-        res.update(bench_dataset(name))
-        res.update(bench_phase2(name))
-        res.update(bench_adapt(name))
-    if not args.skip_sims:
-        res.update(bench_sims())
+    chosen = [(n, f) for n, f in BENCHES if not args.only or any(n.startswith(o) for o in args.only)]
+    if not chosen:
+        ap.error(f"--only matches no entry; entries: {', '.join(n for n, _ in BENCHES)}")
+    info = machine()
+    res = dict(load_average_at_start=f"{os.getloadavg()[0]:.2f}")
+    errors = {}
+    for name, fn in chosen:
+        t0 = time.perf_counter()
+        try:
+            res.update(fn(args))
+        except Exception as err:  # report and go on with the other entries
+            errors[name] = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+            traceback.print_exc()
+        res[f"{name}.bench_wall_s"] = time.perf_counter() - t0
     res["load_average_at_end"] = f"{os.getloadavg()[0]:.2f}"
-    targets = {"branin.phase2_epoch_s": 2.0, "hartmann.phase2_epoch_s": 2.0, "branin.adapt_gains_10000_ms": 5.0,
-               "hartmann.adapt_gains_10000_ms": 5.0, "branin.adapt_1024x2048_s": 0.5,
-               "hartmann.adapt_1024x2048_s": 0.5}
-    print(f"{'measure':44s} {'value':>14s}  target")
+    print(f"backend {info['backend']} ({info['device_kind']} x {info['device_count']}), jax {info['jax']}")
+    print(f"{'measure':48s} {'value':>14s}  target")
     for k, v in res.items():
-        tgt = targets.get(k)
+        tgt = TARGETS.get(k)
         mark = "" if tgt is None else (f"< {tgt}  {'ok' if v < tgt else 'MISSED'}")
-        print(f"{k:44s} {v if isinstance(v, str) else f'{v:14.4g}':>14s}  {mark}")
+        print(f"{k:48s} {v if isinstance(v, str) else f'{v:14.4g}':>14s}  {mark}")
+    for name, msg in errors.items():
+        print(f"{name:48s} {'FAILED':>14s}  {msg}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(dict(results=res, targets=targets), indent=1))
+    Path(args.out).write_text(json.dumps(dict(info=info, results=res, targets=TARGETS, errors=errors), indent=1))
     print(f"wrote {args.out}")
-    return 0
+    return 1 if errors else 0
 
 
 if __name__ == "__main__":
     raise SystemExit(main())
-

@@ -1,4 +1,4 @@
-"""The pipeline: ``python -m experiments.run {dataset,train,train-nll,eval,all,normaliser} --system NAME``.
+"""The pipeline: ``python -m experiments.run {dataset,train,train-nll,eval,all,normaliser,sweep} --system NAME``.
 
 Everything goes under ``<results>/<system>/``: ``dataset/`` (resumable chunks + dataset.npz),
 ``train/`` (orbax training checkpoints, resumable), ``models/seed_<k>/{model,model_phase1}`` (one
@@ -325,11 +325,18 @@ def parser() -> argparse.ArgumentParser:
         if stage in ("eval", "all"):
             p.add_argument("--only", default=None, help="comma-separated method names to evaluate (default: all)")
             p.add_argument("--test-set", default=None, help="evaluation set by name (default: the config's, 'ood')")
+    from experiments import sweep
+
+    sweep.add_parser(sub)
     return ap
 
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    if args.stage == "sweep":
+        from experiments import sweep
+
+        return sweep.run(args)
     try:
         cfg = get_config(args.system, smoke=args.smoke)
         if args.n_tasks is not None:

@@ -37,6 +37,7 @@ import numpy as np
 
 from ..geometry import euler_rpy, quat_to_rot  # noqa: F401  (quat_to_rot re-exported)
 from . import go1 as G
+from . import mpc as M
 
 GAIN_NAMES = ("body_height", "step_freq", "gait_phase", "gait_offset", "gait_bound", "swing_height", "stance_width")
 GAIN_LOW = (-0.15, 2.0, 0.0, 0.0, 0.0, 0.07, 0.15)
@@ -62,6 +63,9 @@ class CtrlState(NamedTuple):
     stance: jax.Array  # (4,) bool, stance flags of the previous step
     lift_xy: jax.Array  # (4, 2) level-frame xy where each foot last lifted off
     v_int: jax.Array  # (3,) integral of the (vx, vy, wz) tracking error (heading frame)
+    f_plan: jax.Array  # (2, 4, 3) MPC ground-reaction forces of its first two steps, world frame
+    c_plan: jax.Array  # (4,) bool, feet in contact at the first MPC step
+    lam: jax.Array  # (N, 16) last MPC solution (pyramid coordinates), the next solve's warm start
 
 
 class Obs(NamedTuple):
@@ -150,18 +154,82 @@ class Tuning(NamedTuple):
     w_fxy: float = 1.0  # its weights: horizontal force (vertical force 10, yaw moment 1)
     w_m: float = 10.0  # roll/pitch moment
     level_swing_xy: float = 0.0  # 1: also rotate the swing xy into the tilted trunk frame
+    # model-predictive stance controller (stance="mpc"): weights of its condensed cost (mpc.MPCWeights)
+    m_rp: float = M.MPCWeights._field_defaults["w_rp"]
+    m_yaw: float = M.MPCWeights._field_defaults["w_yaw"]
+    m_xy: float = M.MPCWeights._field_defaults["w_xy"]
+    m_z: float = M.MPCWeights._field_defaults["w_z"]
+    m_wxy: float = M.MPCWeights._field_defaults["w_wxy"]
+    m_wz: float = M.MPCWeights._field_defaults["w_wz"]
+    m_vxy: float = M.MPCWeights._field_defaults["w_vxy"]
+    m_vz: float = M.MPCWeights._field_defaults["w_vz"]
+    m_alpha: float = M.MPCWeights._field_defaults["alpha"]
+    m_inertia: float = 1.0  # scale of the model's composite inertia (mpc.srb_inertia)
+
+    def mpc_weights(self) -> M.MPCWeights:
+        return M.MPCWeights(self.m_rp, self.m_yaw, self.m_xy, self.m_z, self.m_wxy, self.m_wz, self.m_vxy,
+                            self.m_vz, self.m_alpha)
 
 
-def init_ctrl_state(foot_pos=None) -> CtrlState:
+def init_ctrl_state(foot_pos=None, horizon: int = M.HORIZON) -> CtrlState:
+    """Controller state at rest: clock 0, all feet down (``foot_pos`` (4, 2) their trunk-frame xy),
+    no MPC plan yet (``horizon`` = MPC steps per gait cycle)."""
     if foot_pos is None:
         foot_pos = jnp.zeros((4, 2), jnp.float32)
     return CtrlState(clock=jnp.zeros((), jnp.float32), stance=jnp.ones((4,), bool), lift_xy=jnp.asarray(foot_pos),
-                     v_int=jnp.zeros((3,), jnp.float32))
+                     v_int=jnp.zeros((3,), jnp.float32), f_plan=jnp.zeros((2, 4, 3), jnp.float32),
+                     c_plan=jnp.zeros((4,), bool), lam=jnp.zeros((horizon, 16), jnp.float32))
 
 
-def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float = 0.02, tuning: Tuning = Tuning()):
-    """One controller step of length ``ctrl_dt`` (the system calls it every physics step, 5 ms).  behaviour (7,) raw (the gait triple is snapped to the nearest
-    gait); command (3,) = (vx, vy, wz) in the heading frame.  Returns (q_des (12,), new CtrlState)."""
+STANCE_CONTROLLERS = ("mpc", "wls")
+
+
+def mpc_plan(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float = 0.02, tuning: Tuning = Tuning(),
+             iters: int = 40) -> CtrlState:
+    """Solve the model-predictive stance problem (:mod:`mpc`) for the controller step that follows
+    (clock advanced by ``ctrl_dt``) and store its first two steps' forces (world frame), the
+    contact flags they were planned for, and the solution (next warm start) in the state."""
+    tn = tuning
+    b = jnp.asarray(behaviour, jnp.float32)
+    freq, width = b[1], b[6]
+    gait = snap_gait(b[2:5])
+    ph = foot_phases(jnp.mod(cstate.clock + ctrl_dt * freq, 1.0), gait)
+    stance = ph < DURATION
+    R = quat_to_rot(obs.quat)
+    roll, pitch, yaw = euler_rpy(R)
+    Rz = M.rot_z(yaw)
+    R_rp = Rz.T @ R
+    side = jnp.asarray(G.SIDE, jnp.float32)
+    hip = jnp.asarray(G.HIP_POS, jnp.float32)
+    feet = (jax.vmap(leg_fk)(obs.q.reshape(4, 3), side) + hip) @ R_rp.T  # level heading frame
+    v_cmd, wz_cmd = command[:2], command[2]
+    nom_xy = jnp.stack([hip[:, 0], side * width / 2.0], axis=1)
+    u = v_cmd[None, :] + wz_cmd * jnp.stack([-nom_xy[:, 1], nom_xy[:, 0]], axis=1)
+    inp = M.MPCInput(rp=jnp.stack([roll, pitch]), omega=Rz.T @ (R @ obs.ang_vel), vel=Rz.T @ obs.lin_vel,
+                     height=obs.height, feet=feet, stance=stance, phase=ph, freq=freq,
+                     touchdown=nom_xy + 0.5 * u * (DURATION / freq), v_cmd=v_cmd, wz_cmd=wz_cmd,
+                     h_des=BASE_HEIGHT + b[0], offset=cstate.v_int)
+    prob = M.build_problem(inp, tn.mpc_weights(), G.TOTAL_MASS, tn.m_inertia * M.srb_inertia(), tn.mu_assumed,
+                           n=cstate.lam.shape[0], duration=DURATION)
+    sol = M.solve(prob, lam0=cstate.lam, iters=iters)
+    f_plan = jnp.einsum("ij,skj->ski", Rz, sol.forces)  # heading -> world
+    return cstate._replace(f_plan=f_plan, c_plan=stance, lam=sol.lam)
+
+
+def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float = 0.02, tuning: Tuning = Tuning(),
+               stance_ctrl: str = "mpc", plan: bool = True, mpc_iters: int = 40):
+    """One controller step of length ``ctrl_dt`` (the system calls it every physics step, 5 ms).
+    behaviour (7,) raw (the gait triple is snapped to the nearest gait); command (3,) = (vx, vy, wz)
+    in the heading frame.  Returns (q_des (12,), new CtrlState).
+
+    stance_ctrl (static): "mpc" = model-predictive ground-reaction forces (:mod:`mpc`), "wls" =
+    the one-step weighted-least-squares balance controller.  plan (static, MPC only): solve a new
+    MPC problem at this call (``mpc_iters`` QP iterations); otherwise the stored plan's forces are
+    mapped through the current leg Jacobians (the system plans once per 20 ms control step)."""
+    if stance_ctrl not in STANCE_CONTROLLERS:
+        raise ValueError(f"stance_ctrl must be one of {STANCE_CONTROLLERS}, got {stance_ctrl!r}")
+    if stance_ctrl == "mpc" and plan:
+        cstate = mpc_plan(behaviour, command, obs, cstate, ctrl_dt, tuning, mpc_iters)
     tn = tuning
     b = jnp.asarray(behaviour, jnp.float32)
     height_cmd, freq, swing_h, width = b[0], b[1], b[5], b[6]
@@ -261,6 +329,10 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     f6h = f6h * jnp.minimum(1.0, tn.mu_assumed * f6z[:, None] / jnp.maximum(jnp.linalg.norm(f6h, axis=1, keepdims=True), 1e-6))
     f6w = jnp.concatenate([f6h, f6z[:, None]], axis=1)
     f_world = tn.alloc6 * f6w + (1.0 - tn.alloc6) * f_world
+    f_plan, c_plan, lam = cstate.f_plan, cstate.c_plan, cstate.lam
+    if stance_ctrl == "mpc":
+        # a foot that touched down after the plan was made gets the plan's second-step force
+        f_world = jnp.where(c_plan[:, None], f_plan[0], f_plan[1]) * st[:, None]
     f_trunk = f_world @ R  # each row R^T f
     J = jax.vmap(_leg_jac)(q_meas, side)  # (4, 3, 3)
     tau = -jnp.einsum("lij,li->lj", J, f_trunk)  # (4, 3)
@@ -271,7 +343,8 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     q_stance = q_meas + obs.qd.reshape(4, 3) * (tn.predict * ctrl_dt) + (tau + tn.damp_comp * KD * obs.qd.reshape(4, 3)) / KP
 
     q_des = jnp.where(stance[:, None], q_stance, q_swing)
-    return q_des.reshape(12), CtrlState(clock=clock, stance=stance, lift_xy=lift_xy, v_int=v_int)
+    return q_des.reshape(12), CtrlState(clock=clock, stance=stance, lift_xy=lift_xy, v_int=v_int, f_plan=f_plan,
+                                        c_plan=c_plan, lam=lam)
 
 
 def pd_torque(q_des, q, qd, motor_strength):

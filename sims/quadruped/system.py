@@ -101,6 +101,9 @@ class QuadrupedSystem(System):
     decimation: int = 4  # physics steps per control (logging) step (50 Hz)
     policy_decimation: int = 1  # physics steps per gait-controller call (1 = 200 Hz; 4 = the old 50 Hz)
     tuning: C.Tuning = C.Tuning()  # the gait controller's fixed inner-loop constants
+    stance_controller: str = "wls"  # "mpc": model-predictive stance forces (planned every control step); "wls": one-step balance
+    mpc_horizon: int = 10  # MPC steps per gait cycle
+    mpc_iters: int = 40  # QP iterations per plan (warm-started)
     segment_steps: int = 150  # control steps per adaptation interval (3 s)
     initial_segment_steps: int = 150  # the initial (warm-up) segment
     solver_iterations: int = 1
@@ -117,6 +120,8 @@ class QuadrupedSystem(System):
             raise ValueError("decimation must be >= 1 and segment_steps >= history_length")
         if self.policy_decimation < 1 or self.decimation % self.policy_decimation:
             raise ValueError("policy_decimation must divide decimation")
+        if self.stance_controller not in C.STANCE_CONTROLLERS:
+            raise ValueError(f"stance_controller must be one of {C.STANCE_CONTROLLERS}")
         if not self.gains.contains([self.sample_low, self.sample_high], atol=1e-6).all():
             raise ValueError("the behaviour sampling box must lie inside the gain box")
 
@@ -160,7 +165,7 @@ class QuadrupedSystem(System):
             qpos=qpos,
             qvel=jnp.zeros((18,), jnp.float32),
             qacc_warmstart=jnp.zeros((18,), jnp.float32),
-            ctrl=C.init_ctrl_state(jnp.asarray(feet)),
+            ctrl=C.init_ctrl_state(jnp.asarray(feet), self.mpc_horizon),
             crashed=jnp.zeros((), bool),
             t=jnp.zeros((), jnp.float32),
         )
@@ -208,10 +213,15 @@ class QuadrupedSystem(System):
                 d, cs, tau_sum = carry
                 obs = C.Obs(height=d.qpos[2], quat=d.qpos[3:7], lin_vel=d.qvel[:3], ang_vel=d.qvel[3:6],
                             q=d.qpos[7:], qd=d.qvel[6:])
-                q_des, cs = C.controller(gains, cmd, obs, cs, ctrl_dt=self.dt * pol, tuning=tuning)
+                q_des, cs = C.controller(gains, cmd, obs, cs, ctrl_dt=self.dt * pol, tuning=tuning,
+                                         stance_ctrl=self.stance_controller, plan=False)
                 (d, tau_sum, _), tau_norm = jax.lax.scan(sub, (d, tau_sum, q_des), None, length=pol)
                 return (d, cs, tau_sum), tau_norm
 
+            if self.stance_controller == "mpc":  # plan once per control step, then apply it at every call
+                obs = C.Obs(height=d.qpos[2], quat=d.qpos[3:7], lin_vel=d.qvel[:3], ang_vel=d.qvel[3:6],
+                            q=d.qpos[7:], qd=d.qvel[6:])
+                cs = C.mpc_plan(gains, cmd, obs, cs, ctrl_dt=self.dt * pol, tuning=tuning, iters=self.mpc_iters)
             (d, cs, tau_sum), tau_norm = jax.lax.scan(policy, (d, cs, jnp.zeros(12, jnp.float32)), None,
                                                       length=self.decimation // pol)
             return d, cs, tau_sum / self.decimation, jnp.mean(tau_norm)

@@ -1,0 +1,173 @@
+"""The quadruped's model-predictive stance controller: the box-QP solver against exact solvers,
+the condensed single-rigid-body problem against physics (friction pyramid, weight support),
+and the gait clock's contact schedule against the gaits' phase offsets.  No MJX (fast)."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize as so
+
+from sims.quadruped import GAITS, GAIT_NAMES
+from sims.quadruped import go1 as G
+from sims.quadruped import mpc as M
+from sims.quadruped.gait import DURATION, Tuning, foot_phases
+from sims.quadruped.qp import kkt_residual, solve_dense
+
+
+# --------------------------------------------------------------------------- the QP solver
+@pytest.mark.parametrize("seed", range(4))
+def test_box_qp_matches_nnls(seed):
+    # min ||A x - b||^2 s.t. x >= 0: scipy's active-set NNLS is exact
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(30, 20)) * rng.uniform(0.1, 3.0, size=20)
+    b = rng.normal(size=30)
+    x_ref, _ = so.nnls(A, b)
+    H, g = A.T @ A, -A.T @ b
+    res = solve_dense(jnp.asarray(H, jnp.float32), jnp.asarray(g, jnp.float32), 0.0, jnp.inf, iters=300)
+    assert (x_ref == 0).any() and (x_ref > 0).any()  # both active and free constraints
+    np.testing.assert_allclose(np.asarray(res.x), x_ref, atol=1e-4 * max(1.0, np.abs(x_ref).max()))
+    assert float(res.kkt) < 1e-4 * np.abs(g).max()
+    assert (np.asarray(res.x) >= 0).all()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_box_qp_two_sided_bounds_match_lbfgsb(seed):
+    rng = np.random.default_rng(10 + seed)
+    n = 12
+    Q = rng.normal(size=(n, n))
+    H = Q @ Q.T + 0.1 * np.eye(n)
+    g = 3.0 * rng.normal(size=n)
+    lo, hi = -rng.uniform(0.1, 1.0, n), rng.uniform(0.1, 1.0, n)
+    ref = so.minimize(lambda x: 0.5 * x @ H @ x + g @ x, np.zeros(n), jac=lambda x: H @ x + g, method="L-BFGS-B",
+                      bounds=list(zip(lo, hi)), options=dict(ftol=1e-15, gtol=1e-12, maxiter=10000))
+    res = solve_dense(jnp.asarray(H, jnp.float32), jnp.asarray(g, jnp.float32), jnp.asarray(lo, jnp.float32),
+                      jnp.asarray(hi, jnp.float32), iters=500)
+    x = np.asarray(res.x)
+    assert ((x >= lo - 1e-6) & (x <= hi + 1e-6)).all()
+    np.testing.assert_allclose(x, ref.x, atol=1e-3)
+    # the KKT (natural) residual of the reference is as small as ours: both are optima
+    assert float(kkt_residual(jnp.asarray(H @ x + g), jnp.asarray(x), lo, hi)) < 1e-3
+
+
+def test_box_qp_vmaps_and_jits():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(5, 8, 6))
+    H = jnp.asarray(np.einsum("bmi,bmj->bij", A, A) + 0.1 * np.eye(6), jnp.float32)
+    g = jnp.asarray(rng.normal(size=(5, 6)), jnp.float32)
+    batched = jax.jit(jax.vmap(lambda h, q: solve_dense(h, q, 0.0, jnp.inf, iters=200).x))(H, g)
+    for i in range(5):
+        x_ref, _ = so.nnls(np.linalg.cholesky(np.asarray(H[i], np.float64)).T,
+                           -np.linalg.solve(np.linalg.cholesky(np.asarray(H[i], np.float64)), np.asarray(g[i])))
+        np.testing.assert_allclose(np.asarray(batched[i]), x_ref, atol=1e-4)
+
+
+# --------------------------------------------------------------------------- the MPC problem
+FEET = np.stack([G.HIP_POS[:, 0], G.SIDE * 0.1375, np.full(4, -(0.30 - G.FOOT_RADIUS))], axis=1).astype(np.float32)
+
+
+def _input(stance, phase, cmd=(0.0, 0.0, 0.0), rp=(0.0, 0.0), omega=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0)):
+    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return M.MPCInput(rp=f(rp), omega=f(omega), vel=f(vel), height=f(0.30), feet=f(FEET), stance=jnp.asarray(stance),
+                      phase=f(phase), freq=f(3.0), touchdown=f(FEET[:, :2]), v_cmd=f(cmd[:2]), wz_cmd=f(cmd[2]),
+                      h_des=f(0.30), offset=jnp.zeros(3))
+
+
+@functools.partial(jax.jit, static_argnames=("duration", "iters"))
+def _solve(inp, duration=DURATION, iters=3000, mu=0.5):
+    prob = M.build_problem(inp, Tuning().mpc_weights(), G.TOTAL_MASS, M.srb_inertia(), mu, duration=duration)
+    return prob, M.solve(prob, iters=iters)
+
+
+def test_standing_forces_carry_the_weight():
+    # all four feet down for the whole horizon (stance fraction 1), at rest on the reference:
+    # the applied (first-step) forces sum to the weight, are vertical and (by symmetry) nearly
+    # equal; so is the first half of the plan (a finite horizon without terminal cost lets
+    # the last steps' forces, which hardly move the predicted states, relax)
+    prob, sol = _solve(_input([True] * 4, [0.0] * 4), duration=1.0)
+    f = np.asarray(M.forces_of(prob, sol.lam))  # (N, 4, 3)
+    weight = G.TOTAL_MASS * 9.81
+    np.testing.assert_allclose(f[0, :, 2].sum(), weight, rtol=0.015)
+    np.testing.assert_allclose(f[: len(f) // 2, :, 2].sum(axis=1), weight, rtol=0.03)
+    assert np.abs(f[0, :, :2].sum(axis=0)).max() < 0.01 * weight
+    np.testing.assert_allclose(f[0, :, 2], weight / 4, rtol=0.05)
+    # ... and the planned trajectory stays near the reference (height within 2 cm)
+    p_err, _ = M.predicted_errors(prob, sol.lam)
+    assert float(jnp.abs(p_err[:, 2]).max()) < 0.02 and float(jnp.abs(p_err[:, 3:5]).max()) < 0.01
+
+
+@pytest.mark.parametrize("case", ["trot_forward", "pace_forward", "bound_turn", "trot_rolled"])
+def test_forces_in_friction_pyramid_and_zero_in_swing(case):
+    gait = {"trot_forward": 1, "pace_forward": 3, "bound_turn": 2, "trot_rolled": 1}[case]
+    ph = np.asarray(foot_phases(jnp.float32(0.1), jnp.asarray(GAITS[gait])))
+    kw = {"trot_forward": dict(cmd=(1.0, 0.0, 0.0)), "pace_forward": dict(cmd=(0.5, 0.0, 0.0)),
+          "bound_turn": dict(cmd=(0.5, 0.0, 1.0)), "trot_rolled": dict(rp=(0.2, -0.1), omega=(1.0, 0.5, 0.0))}[case]
+    mu = 0.5
+    prob, sol = _solve(_input(ph < DURATION, ph, **kw), mu=mu)
+    f = np.asarray(M.forces_of(prob, sol.lam))
+    # the contact schedule the plan used, rebuilt independently from the gait clock
+    k = np.arange(f.shape[0])
+    contact = np.mod(ph[None, :] + (k[:, None] + 0.5) / f.shape[0], 1.0) < DURATION
+    contact[0] = ph < DURATION
+    assert (f[..., 2] >= -1e-4).all()
+    assert (np.abs(f[..., 0]) <= mu * f[..., 2] + 1e-3).all() and (np.abs(f[..., 1]) <= mu * f[..., 2] + 1e-3).all()
+    np.testing.assert_array_equal(f[~contact], 0.0)
+    assert f[contact][:, 2].max() > 10.0  # the stance feet do push
+    assert float(sol.kkt) < 1e-3 * float(jnp.abs(M.linear_term(prob)).max())
+
+
+def test_structured_hessian_matches_dense_qp():
+    # the implicit mat-vec equals the explicit Hessian, and the solution is the dense QP's optimum
+    ph = np.asarray(foot_phases(jnp.float32(0.3), jnp.asarray(GAITS[4])))
+    prob, sol = _solve(_input(ph < DURATION, ph, cmd=(0.75, 0.0, 0.3)))
+    H, g = M.dense_hessian(prob)
+    H = np.asarray(H, np.float64)
+    np.testing.assert_allclose(H, H.T, atol=1e-6 * np.abs(H).max())
+    assert np.linalg.eigvalsh(H).min() > 0  # the regulariser makes it strictly convex
+    x = np.asarray(sol.lam).reshape(-1)
+    grad = H @ x + np.asarray(g)
+    hi = 250.0
+    ref = so.minimize(lambda y: 0.5 * y @ H @ y + np.asarray(g) @ y, x * 0, jac=lambda y: H @ y + np.asarray(g),
+                      method="L-BFGS-B", bounds=[(0.0, hi)] * x.size, options=dict(ftol=1e-16, gtol=1e-12, maxiter=20000))
+    obj = lambda y: 0.5 * y @ H @ y + np.asarray(g) @ y  # noqa: E731
+    assert obj(x) <= obj(ref.x) + 1e-6 * abs(obj(ref.x))
+    assert float(kkt_residual(jnp.asarray(grad), jnp.asarray(x), 0.0, hi)) < 1e-3 * np.abs(np.asarray(g)).max()
+
+
+def test_plan_corrects_attitude_in_the_right_direction():
+    # rolled left side up (roll > 0) and pitched nose down (pitch > 0): the first-step moment of
+    # the planned forces about the trunk is negative about x and y
+    prob, sol = _solve(_input([True] * 4, [0.0] * 4, rp=(0.1, 0.1)), duration=1.0)
+    f = np.asarray(sol.forces[0])
+    tau = np.cross(FEET, f).sum(axis=0)
+    assert tau[0] < -0.02 and tau[1] < -0.02
+
+
+# --------------------------------------------------------------------------- the gait clock
+@pytest.mark.parametrize("gi", range(len(GAITS)))
+def test_contact_schedule_matches_phase_offsets(gi):
+    phase, offset, bound = GAITS[gi]
+    clocks = np.arange(400) / 400.0
+    ph = np.asarray(jax.vmap(lambda c: foot_phases(c, jnp.asarray(GAITS[gi])))(jnp.asarray(clocks)))  # (T, 4)
+    stance = ph < DURATION
+    # walk-these-ways offsets of FR, FL, RR, RL relative to the clock
+    lag = np.array([offset, phase + offset + bound, phase, bound]) % 1.0
+    for leg in range(4):
+        np.testing.assert_array_equal(stance[:, leg], np.mod(clocks + lag[leg], 1.0) < 0.5)
+        assert abs(stance[:, leg].mean() - DURATION) < 0.01
+    same = lambda a, b: (stance[:, a] == stance[:, b]).all()  # noqa: E731
+    anti = lambda a, b: (stance[:, a] != stance[:, b]).all()  # noqa: E731
+    FR, FL, RR, RL = range(4)
+    name = GAIT_NAMES[gi]
+    if name == "pronk":
+        assert same(FR, FL) and same(FR, RR) and same(FR, RL)
+    elif name == "trot":
+        assert same(FR, RL) and same(FL, RR) and anti(FR, FL)
+    elif name == "bound":
+        assert same(FR, FL) and same(RR, RL) and anti(FR, RR)
+    elif name == "pace":
+        assert same(FR, RR) and same(FL, RL) and anti(FR, FL)
+    else:  # gallop (phase 0.25): the diagonals move together, a quarter cycle apart
+        assert same(FR, RL) and same(FL, RR)
+        assert abs((stance[:, FR] == stance[:, FL]).mean() - 0.5) < 0.01

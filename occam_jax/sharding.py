@@ -11,8 +11,12 @@ is gathered back to host numpy on every process.
     out = map_sharded(fn, part, size=256)    # pad every chunk to 256 rows: one compile
     out = map_sharded(g, part, size=256, shared=adapter)   # g(adapter, part), adapter replicated
 
-Each row is computed exactly as in a one-process run (the per-row program is the same), which
-``tests/test_distributed.py`` checks bit for bit.
+Each row runs the same per-row program as in a one-process run, so the numbers agree bit for
+bit (``tests/test_distributed.py``) as long as that program does not round differently at
+another batch size.  XLA's CPU reductions can: ``jnp.sum`` over a small axis may add in another
+order once a device holds more rows, and chaotic simulators amplify that last bit (the race
+car therefore sums its four wheels in a fixed order).  Elementwise math, gathers and exact
+reductions (min, max, any) do not depend on the batch size.
 """
 from __future__ import annotations
 

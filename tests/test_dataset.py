@@ -127,3 +127,25 @@ def test_dataset_errors(tmp_path):
         dataset.load(path, get_system("hartmann"))
     with pytest.raises(ValueError, match=">= 1"):
         dataset.generate(system, tmp_path / "z", 0, 4, seed=0, progress=False)
+
+
+@pytest.mark.slow  # two race-car compilations
+def test_race_car_pooled_points_equal_the_plain_vmapped_recipe():
+    """RaceCar.run_points (lanes refilled from a queue) = vmapping run_initial then run_segment,
+    bit for bit, with the pool's 256 lanes against the recipe's 2,048 rows at once (so the
+    result must not depend on the batch size either)."""
+    system = get_system("racecar", bank_size=8, segment_length=30, task_dim=10, max_steps=300)
+    n = 2048
+    k = jax.random.split(jax.random.PRNGKey(0), 5)
+    params = system.params.sample_train(k[0], (n,))
+    tasks = jax.vmap(system.sample_task)(jax.random.split(k[1], n))
+    states = jax.vmap(system.init_state)(params, tasks)
+    g0, g1 = system.gains.sample(k[2], (n,)), system.gains.sample(k[3], (n,))
+    keys = jax.random.split(k[4], n)
+    args = (params, g0, g1, tasks, states, keys, keys)
+    ref = jax.jit(lambda *a: dataset._run_points_vmapped(system, *a))(*args)
+    pool = jax.jit(lambda *a: system.run_points(*a, lanes=256, block=16))(*args)
+    for key in ("history", "task", "crashed", "metrics"):
+        np.testing.assert_array_equal(np.asarray(pool[key]), np.asarray(ref[key]), err_msg=key)
+    crashed = np.asarray(ref["crashed"])
+    assert 0.05 < crashed.mean() < 0.95  # both outcomes occur, so segment ends of both kinds are covered

@@ -170,6 +170,13 @@ def speed(st: CarState) -> jax.Array:
     return jnp.sqrt(st.vx**2 + st.vy**2)
 
 
+def _sum4(x) -> jax.Array:
+    """Sum over the 4 wheels in a fixed order.  ``jnp.sum`` would leave the order to XLA, whose
+    CPU reduction loop depends on the batch size, so one car's result would depend on how many
+    cars are simulated with it (and the chaotic dynamics amplify the last bit)."""
+    return ((x[..., 0] + x[..., 1]) + x[..., 2]) + x[..., 3]
+
+
 def step(cp: CarParams, st: CarState, steer_cmd, gas_cmd, brake, on_road) -> tuple[CarState, StepInfo]:
     """Advance one DT.
 
@@ -209,9 +216,9 @@ def step(cp: CarParams, st: CarState, steer_cmd, gas_cmd, brake, on_road) -> tup
     fy = f_p * spsi + f_f * cpsi
 
     # rigid body, semi-implicit Euler with Box2D's per-step caps
-    torque = jnp.sum(rx * fy - ry * fx)
-    vx = st.vx + DT * jnp.sum(fx) / cp.mass
-    vy = st.vy + DT * jnp.sum(fy) / cp.mass
+    torque = _sum4(rx * fy - ry * fx)
+    vx = st.vx + DT * _sum4(fx) / cp.mass
+    vy = st.vy + DT * _sum4(fy) / cp.mass
     ang_vel = st.ang_vel + DT * torque / cp.inertia
     v = jnp.sqrt(vx**2 + vy**2)
     cap = jnp.minimum(1.0, MAX_TRANSLATION / jnp.maximum(v * DT, 1e-12))

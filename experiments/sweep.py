@@ -27,6 +27,8 @@ Output under ``<results>/<system>/sweeps/<name>/``:
   what is missing).  A folder holding a sweep with other settings is never resumed silently.
 
 The reward is the system's fixed reporting normaliser (:meth:`occam_jax.system.System.reward`).
+Under ``python -m experiments.launch -n N -- -m experiments.sweep ...`` every process evaluates its
+shard of each chunk and process 0 writes the files.
 """
 from __future__ import annotations
 
@@ -276,13 +278,14 @@ def _load(path: Path, fp: str) -> Episode | None:
 
 def evaluate_points(method: MethodSpec, points, tasks, seeds, n_trials: int, chunk_rows: int | None = None,
                     schedules=None, folder: Path | None = None, base_fp: str = "", progress: bool = True,
-                    desc: str = "sweep") -> tuple[Episode, int]:
+                    desc: str = "sweep", reuse: bool = True) -> tuple[Episode, int]:
     """Every (point x task) row with every seed: an Episode shaped (N*K, S, ...), rows point-major.
 
     points (N, P); tasks leading axis K; schedules (N, T, P) optional.  Rows are split into chunks of
     ``chunk_rows`` (the last one padded to the same size, so one program serves them all); with
-    ``folder`` and a method fingerprint, finished chunks are saved there and re-used.  Returns the
-    Episode and the number of chunks computed (not re-used).
+    ``folder`` and a method fingerprint, finished chunks are saved there (by process 0 of a
+    multi-process run) and, with ``reuse``, re-used.  Returns the Episode and the number of chunks
+    computed (not re-used).
     """
     from tqdm.auto import tqdm
 
@@ -291,7 +294,8 @@ def evaluate_points(method: MethodSpec, points, tasks, seeds, n_trials: int, chu
     n_rows, S = points.shape[0] * K, len(seeds)
     rows = min(chunk_rows or n_rows, n_rows)
     resume = folder is not None and method.fingerprint is not None
-    if resume:
+    writer = resume and jax.process_index() == 0
+    if writer:
         folder.mkdir(parents=True, exist_ok=True)
     parts, computed = [], 0
     with tqdm(total=n_rows * S, desc=desc, unit="run", disable=not progress) as bar:
@@ -299,7 +303,7 @@ def evaluate_points(method: MethodSpec, points, tasks, seeds, n_trials: int, chu
             m = min(rows, n_rows - start)
             path = folder / f"chunk_{c:05d}.npz" if resume else None
             fp = _hash(base_fp, method.fingerprint, c, rows)
-            ep = _load(path, fp) if resume else None
+            ep = _load(path, fp) if resume and reuse else None
             if ep is None:
                 idx = start + np.minimum(np.arange(rows), m - 1)  # pad by repeating the last row
                 sched = None if schedules is None else np.asarray(schedules, np.float32)[idx // K]
@@ -308,7 +312,7 @@ def evaluate_points(method: MethodSpec, points, tasks, seeds, n_trials: int, chu
                               chunk=rows * S, progress=False, param_schedules=sched)
                 ep = Episode(*(np.asarray(x)[:m] for x in ep))
                 computed += 1
-                if resume:
+                if writer:
                     _save(path, ep, fp)
             parts.append(ep)
             bar.update(m * S)
@@ -349,7 +353,7 @@ class SweepResult:
 
 def run_sweep(system, axes: list[Axis], base, tasks, task_ids: list[int], seeds, n_trials: int,
               methods: dict[str, MethodSpec], last_k: int = 5, chunk_runs: int = 256, out: Path | None = None,
-              base_fp: str = "", progress: bool = True) -> SweepResult:
+              base_fp: str = "", progress: bool = True, reuse: bool = True) -> SweepResult:
     """Evaluate every method on every (grid point x task x seed); with ``out``, chunks are resumable
     under ``out/chunks/<method>/`` (methods with a fingerprint only)."""
     points, values = grid(axes, base)
@@ -360,7 +364,7 @@ def run_sweep(system, axes: list[Axis], base, tasks, task_ids: list[int], seeds,
         t0 = time.time()
         folder = None if out is None else out / "chunks" / slug(name)
         ep, computed[name] = evaluate_points(m, points, tasks, seeds, n_trials, rows, folder=folder,
-                                             base_fp=base_fp, progress=progress, desc=f"sweep: {name}")
+                                             base_fp=base_fp, progress=progress, desc=f"sweep: {name}", reuse=reuse)
         secs[name] = time.time() - t0
         eps[name] = ep
         runs[name] = {k: v.reshape((N, K, S) + v.shape[2:]) for k, v in run_summary(ep, last_k).items()}
@@ -407,7 +411,12 @@ def point_stats(r: dict):
     return mean, std, crash, g
 
 
+def _fmt(x: float, spec: str = ".3g") -> str:
+    return format(x, spec) if np.isfinite(x) else "-"
+
+
 def summary_rows(res: SweepResult) -> list[dict]:
+    """One row per grid point ("-": no launched run, or no run without a crash for the gains)."""
     stats = {name: point_stats(r) for name, r in res.runs.items()}
     first = next(iter(res.runs.values()))
     rows = []
@@ -415,12 +424,12 @@ def summary_rows(res: SweepResult) -> list[dict]:
         row = {a.label: f"{v:.4g}" for a, v in zip(res.axes, res.values[i])}
         row["launched runs"] = int(first["launched"][i].sum())
         for name, (mean, std, crash, _) in stats.items():
-            row[f"{name} reward"] = f"{mean[i]:.3f} ± {std[i]:.3f}"
+            row[f"{name} reward"] = f"{mean[i]:.3f} ± {std[i]:.3f}" if np.isfinite(mean[i]) else "-"
             if res.system.is_robot:
-                row[f"{name} crash %"] = f"{100 * crash[i]:.0f}"
+                row[f"{name} crash %"] = _fmt(100 * crash[i], ".0f")
         for name, (_, _, _, g) in stats.items():
             if res.adaptive[name]:
-                row.update({f"{name} {gn}": f"{g[i, j]:.3g}" for j, gn in enumerate(res.system.gain_names)})
+                row.update({f"{name} {gn}": _fmt(g[i, j]) for j, gn in enumerate(res.system.gain_names)})
         rows.append(row)
     return rows
 
@@ -726,25 +735,29 @@ def _run(args) -> int:
                          "fewer values or raise --max-gb (and lower --chunk)")
     root = Path(args.results) / (args.system if args.n_tasks is None else f"{args.system}_{args.n_tasks}tasks")
     out = root / "sweeps" / (args.name or default_name(axes))
-    if args.fresh and out.exists():
+    writer = jax.process_index() == 0  # one writer in a multi-process run (experiments.launch)
+    if args.fresh and out.exists() and writer:
         shutil.rmtree(out)
     settings = dict(system=repr(system), axes=[dataclasses.asdict(a) for a in axes], base=base.tolist(),
                     tasks=task_ids, seeds=seeds, n_trials=n_trials, last_k=last_k, train_seed=cfg.train_seeds[0])
-    if (out / "sweep.json").exists():
+    if (out / "sweep.json").exists() and not args.fresh:
         old = json.loads((out / "sweep.json").read_text())
         differ = sorted(k for k in settings if json.dumps(old.get(k)) != json.dumps(settings[k]))
         if differ:
             raise SweepError(f"{out} holds a sweep with other settings ({', '.join(differ)}); pass --fresh to replace "
                              "it or --name for a new folder")
     methods, model = build_methods(names, cfg, root, system)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sweep.json").write_text(json.dumps(settings, indent=1) + "\n")
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sweep.json").write_text(json.dumps(settings, indent=1) + "\n")
     if options.get("backend") == "analytic":
         print(f"[sweep] {system.name}: analytic rigid-body backend (not MuJoCo MJX)")
     print(f"[sweep] {system.name}: {n_points} points x {len(task_ids)} tasks x {len(seeds)} seeds = {n_runs} runs "
           f"per method, {n_trials} trials, methods {names} -> {out}")
     res = run_sweep(system, axes, base, tasks, task_ids, seeds, n_trials, methods, last_k, args.chunk, out,
-                    base_fp=_hash(settings), progress=not args.no_progress)
+                    base_fp=_hash(settings), progress=not args.no_progress and writer, reuse=not args.fresh)
+    if not writer:
+        return 0
     md = write_reports(res, out, options, model)
     for n in names:
         print(f"[sweep] {n}: {n_runs} runs in {res.seconds[n]:.1f} s ({res.computed[n]} chunk(s) computed)")

@@ -5,8 +5,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import pytest  # noqa: E402
 
 
@@ -14,8 +12,8 @@ import pytest  # noqa: E402
 def tiny_branin(tmp_path_factory):
     """A small Branin dataset and a briefly trained model, shared by the tests."""
     from occam_jax import dataset
-    from occam_jax.model import ModelConfig, fit_scalers, init_model
-    from occam_jax.train import TrainConfig, fit, prepare, split_tasks
+    from occam_jax.model import ModelConfig
+    from occam_jax.train import TrainConfig, fit_seeds
     from sims import get_system
 
     system = get_system("branin")
@@ -23,11 +21,8 @@ def tiny_branin(tmp_path_factory):
     path = dataset.generate(system, root / "dataset", n_tasks=80, points_per_task=32, seed=0, chunk_tasks=40,
                             progress=False)
     data = dataset.load(path, system)
-    scalers = fit_scalers(system, system.invert(jnp.asarray(data["metrics"])), data["history"], data["task"])
-    model0 = init_model(ModelConfig.for_system(system, hidden=(16, 16, 16), n_bases=5), scalers,
-                        jax.random.PRNGKey(0))
-    train, val = split_tasks(prepare(system, data, scalers), 0.1)
-    cfg = TrainConfig(phase1_epochs=6, phase2_epochs=6, phase1_lr=1e-2, tasks_per_step=4, checkpoint_every=3)
-    model, phase1, log = fit(model0, train, val, cfg, ckpt_dir=root / "ckpt", progress=False)
-    return dict(system=system, data=data, scalers=scalers, model0=model0, model=model, phase1=phase1, log=log,
-                train=train, val=val, cfg=cfg, root=root)
+    cfg = TrainConfig(phase1_epochs=6, phase2_epochs=6, phase1_lr=1e-2, tasks_per_step=4, checkpoint_every=3,
+                      val_fraction=0.1)
+    mcfg = ModelConfig.for_system(system, hidden=(16, 16, 16), n_bases=5)
+    [(model, phase1, log)] = fit_seeds(system, mcfg, cfg, data, [0], root / "ckpt", progress=False)
+    return dict(system=system, data=data, model=model, phase1=phase1, log=log, cfg=cfg, root=root)

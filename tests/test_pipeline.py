@@ -14,37 +14,56 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def smoke_results(tmp_path_factory):
     out = tmp_path_factory.mktemp("results")
-    assert run.main(["all", "--system", "branin", "--smoke", "--results", str(out), "--no-progress"]) == 0
+    assert run.main(["all", "--system", "branin", "--smoke", "--seeds", "2", "--results", str(out),
+                     "--no-progress"]) == 0
     return out / "branin"
 
 
 def test_pipeline_writes_dataset_checkpoint_tables_and_plots(smoke_results):
     r = smoke_results
-    for f in ("dataset/dataset.npz", "model/model.json", "model_phase1/model.json", "table.md", "table.csv",
-              "search.md", "best_per_trial.png", "training.png", "eval/occam.npz"):
+    for seed in (0, 1):
+        for f in ("model/model.json", "model_phase1/model.json", "training.png"):
+            assert (r / "models" / f"seed_{seed}" / f).exists(), f
+        assert (r / "eval" / "occam" / f"seed_{seed}.npz").exists()
+    for f in ("dataset/dataset.npz", "table.md", "table.csv", "search.md", "best_per_trial.png", "provenance.json"):
         assert (r / f).exists(), f
     table = (r / "table.md").read_text()
     for method in ("OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)"):
-        assert f"| {method} |" in table
+        row = next(line for line in table.splitlines() if line.startswith(f"| {method} |"))
+        assert row.split("|")[3].strip() != "-"  # the spread between the two training seeds
     assert (r / "best_per_trial.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_evaluation_values_are_the_true_function_at_the_chosen_gains(smoke_results):
-    ep = run.load_episode(smoke_results / "eval" / "occam.npz")
+    ep = np.load(smoke_results / "eval" / "occam" / "seed_1.npz")
     params = np.asarray(__import__("json").loads((smoke_results / "eval" / "test_params.json").read_text())["params"])
     from sims import get_system
 
     s = get_system("branin")
-    f = s.evaluate(ep.gains, params[:, None, None, :])
-    np.testing.assert_allclose(ep.metrics[..., 0], f, rtol=1e-5)
-    assert np.all(s.gains.contains(ep.gains.reshape(-1, 2)))
+    f = s.evaluate(ep["gains"], params[:, None, None, :])
+    np.testing.assert_allclose(ep["metrics"][..., 0], f, rtol=1e-5)
+    assert np.all(s.gains.contains(ep["gains"].reshape(-1, 2)))
 
 
-def test_rerunning_eval_reuses_finished_methods(smoke_results):
-    before = (smoke_results / "eval" / "occam.npz").stat().st_mtime_ns
+def test_rerunning_eval_reuses_finished_methods_and_recomputes_stale_ones(smoke_results):
+    fresh, stale = smoke_results / "eval" / "occam" / "seed_0.npz", smoke_results / "eval" / "occam" / "seed_1.npz"
+    before = fresh.stat().st_mtime_ns
+    with np.load(stale) as f:
+        arrays = dict(f)
+    np.savez(stale, **{**arrays, "fingerprint": np.asarray("made by another model")})
+    assert run.main(["eval", "--system", "branin", "--smoke", "--seeds", "2", "--results",
+                     str(smoke_results.parent), "--no-progress"]) == 0
+    assert fresh.stat().st_mtime_ns == before
+    with np.load(stale) as f:
+        assert str(f["fingerprint"]) == str(arrays["fingerprint"])  # recomputed with the right fingerprint
+        np.testing.assert_array_equal(f["gains"], arrays["gains"])
+
+
+def test_unknown_method_names_list_the_valid_ones(smoke_results, capsys):
     assert run.main(["eval", "--system", "branin", "--smoke", "--results", str(smoke_results.parent),
-                     "--no-progress"]) == 0
-    assert (smoke_results / "eval" / "occam.npz").stat().st_mtime_ns == before
+                     "--only", "NOPE", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "NOPE" in err and "'OCCAM (context-only)'" in err
 
 
 def test_cli_errors_are_clear(tmp_path):
@@ -53,7 +72,7 @@ def test_cli_errors_are_clear(tmp_path):
     assert p.returncode == 2 and "rocket" in p.stderr
     p = subprocess.run([sys.executable, "-m", "experiments.run", "train", "--system", "branin", "--results",
                         str(tmp_path)], cwd=ROOT, capture_output=True, text=True)
-    assert p.returncode == 2 and "dataset not found" in p.stderr
+    assert p.returncode == 2 and "dataset not found" in p.stderr and str(tmp_path) in p.stderr
     p = subprocess.run([sys.executable, "-m", "experiments.run", "dataset", "--system", "branin", "--n-tasks", "5",
                         "--results", str(tmp_path)], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2 and "--n-tasks" in p.stderr

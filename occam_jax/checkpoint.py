@@ -17,6 +17,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 from flax import serialization, traverse_util
 
@@ -133,10 +134,12 @@ def save_model(path, model: OccamModel, extra: dict | None = None, fingerprint: 
 
 
 def _template(config: ModelConfig) -> OccamModel:
+    """A zero model of ``config``'s shapes (traced, not run: no compile, no op-by-op init)."""
     G, M, D = config.gain_dim, config.n_metrics, config.history_dim
     z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
-    scalers = Scalers(z(G), z(G) + 1, z(M), z(M) + 1, z(D), z(D) + 1, z(), z() + 1)
-    return init_model(config, scalers, jax.random.PRNGKey(0))
+    shapes = jax.eval_shape(
+        lambda: init_model(config, Scalers(z(G), z(G), z(M), z(M), z(D), z(D), z(), z()), jax.random.PRNGKey(0)))
+    return jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes)
 
 
 def model_info(path) -> dict:
@@ -177,4 +180,4 @@ def load_model(path, fingerprint: str | None = None) -> OccamModel:
             tree = ckptr.restore(path / "arrays", _to_tree(template))
     except Exception as err:
         raise ValueError(f"model checkpoint {path} is corrupt or incomplete: {_short(err)}") from None
-    return _from_tree(template, tree)
+    return jax.tree.map(jnp.asarray, _from_tree(template, tree))

@@ -43,6 +43,7 @@ import re
 import shutil
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -349,6 +350,7 @@ class SweepResult:
     adaptive: dict  # method -> bool
     seconds: dict  # method -> wall time
     computed: dict  # method -> chunks computed
+    last_k: int = 5  # final reward = mean of the last last_k trials
 
 
 def run_sweep(system, axes: list[Axis], base, tasks, task_ids: list[int], seeds, n_trials: int,
@@ -369,7 +371,7 @@ def run_sweep(system, axes: list[Axis], base, tasks, task_ids: list[int], seeds,
         eps[name] = ep
         runs[name] = {k: v.reshape((N, K, S) + v.shape[2:]) for k, v in run_summary(ep, last_k).items()}
     return SweepResult(system, list(axes), np.asarray(base), points, values, list(task_ids), list(seeds), eps, runs,
-                       {k: m.adaptive for k, m in methods.items()}, secs, computed)
+                       {k: m.adaptive for k, m in methods.items()}, secs, computed, last_k)
 
 
 # ---------------------------------------------------------------------------------------
@@ -445,7 +447,8 @@ def header_lines(res: SweepResult, options: dict | None = None, model: str | Non
              f"methods: {', '.join(res.runs)}",
              f"- fixed parameters: {fixed or '(none)'}",
              f"- tasks: {res.task_ids}; seeds: {res.seeds}; {res.episodes[next(iter(res.episodes))].reward.shape[-1]} "
-             "trials; reward: the fixed reporting normaliser, final = mean of the last trials (0 once crashed)"]
+             f"trials; reward: the fixed reporting normaliser, final = mean of the last {res.last_k} trials"
+             + (" (0 once crashed)" if s.is_robot else "")]
     if options:
         lines.append(f"- system options: {', '.join(f'{k}={v}' for k, v in options.items())}"
                      + (" (analytic rigid-body backend, not MuJoCo MJX)" if options.get("backend") == "analytic"
@@ -541,7 +544,8 @@ def difference_grid(res: SweepResult, a: str = "OCCAM", b: str = "Nominal") -> n
     d = res.runs[a]["reward"] - res.runs[b]["reward"]  # NaN where not launched
     n0, n1 = res.axes[0].n, res.axes[1].n
     d = d.reshape(n0, n1, -1)
-    with np.errstate(all="ignore"):
+    with warnings.catch_warnings():  # cells without a run launched in both: NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
         return np.nanmean(d, axis=-1)
 
 
@@ -562,7 +566,7 @@ def plot_difference(res: SweepResult, path: Path, a: str = "OCCAM", b: str = "No
                 ax.text(j, i, f"{d[i, j]:.2f}", ha="center", va="center", fontsize=6)
     fig.colorbar(im, label=f"final reward: {a} - {b}")
     extra = " (mean over further axes)" if len(res.axes) > 2 else ""
-    ax.set_title(f"{res.system.name}: {a} minus {b}{extra}", fontsize=9)
+    ax.set_title(f"{res.system.name}: {a} minus {b}{extra}; blank: no run launched", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

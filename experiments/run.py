@@ -28,6 +28,7 @@ import numpy as np
 from experiments import extras, report
 from experiments.configs import ExperimentConfig, get_config
 from occam_jax import adapters, checkpoint, dataset
+from occam_jax.baselines.lkgp import lk_gp
 from occam_jax.evaluate import Episode, evaluate
 from occam_jax.model import ModelConfig
 from sims import SYSTEMS, get_system
@@ -124,11 +125,11 @@ def methods(cfg: ExperimentConfig, root: Path, system) -> dict[str, Method]:
     warm = adapters.nominal(system).gains_unit if cfg.warm_start else None
     opts = dict(n_replay=cfg.n_replay, first_gains=warm)
 
-    def learned(factory, kind="model", search=cfg.search, **kw):
+    def learned(factory, kind="model", search=cfg.search, options=opts, **kw):
         ads, fps = [], []
         for seed in cfg.train_seeds:
             m = checkpoint.load_model(model_dir(root, seed, kind))
-            ads.append(factory(m, search, **opts, **kw))
+            ads.append(factory(m, search, **options, **kw))
             fps.append(fingerprint(checkpoint.model_fingerprint(model_dir(root, seed, kind)), factory.__name__, search,
                                    cfg.n_replay, cfg.warm_start, kw))
         return Method(tuple(ads), system, tuple(fps))
@@ -138,6 +139,7 @@ def methods(cfg: ExperimentConfig, root: Path, system) -> dict[str, Method]:
         "OCCAM (no-meta)": learned(adapters.no_meta, "model_phase1"),
         "OCCAM (context-only)": learned(adapters.context_only),
         "OCCAM + refine": learned(adapters.occam, search=refine_search(cfg)),
+        "LK-GP": learned(lk_gp_adapter, "model_phase1", options={}, n_trials=cfg.n_trials),
     }
     if (model_dir(root, cfg.train_seeds[0], "model_nll") / "model.json").exists():
         out["OCCAM (NLL loss)"] = learned(adapters.occam, "model_nll")
@@ -147,8 +149,13 @@ def methods(cfg: ExperimentConfig, root: Path, system) -> dict[str, Method]:
     return out
 
 
+def lk_gp_adapter(phase1_model, search, n_trials: int):
+    """LK-GP on the phase-1 network, with the config's candidate sizes and beta schedule."""
+    return lk_gp(phase1_model, n_trials, search)
+
+
 def method_names(cfg: ExperimentConfig, system) -> list[str]:
-    names = ["OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM + refine", "OCCAM (NLL loss)"]
+    names = ["OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM + refine", "OCCAM (NLL loss)", "LK-GP"]
     if system.is_robot:
         names += ["Nominal", *system.baseline_variants()]
     return names
@@ -266,7 +273,7 @@ def write_robot_reports(cfg: ExperimentConfig, root: Path, system, results: dict
 
 
 def write_reports(cfg: ExperimentConfig, root: Path, system, results: dict, title: str) -> None:
-    main = {m: results[m] for m in ("OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)") if m in results}
+    main = {m: results[m] for m in ("LK-GP", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM") if m in results}
     md = report.write_table(report.benchmark_rows(system.name, main, cfg.last_k), root / "table",
                             f"{title} (supp. Table 10 rows)")
     search_rows = report.benchmark_rows(system.name, {m: results[m] for m in ("OCCAM", "OCCAM + refine")

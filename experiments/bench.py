@@ -208,7 +208,17 @@ BENCHES = [
     ("hartmann.adapt_parts", lambda a: bench_adapt_parts("hartmann")),
     ("racecar.dataset", lambda a: bench_racecar_dataset(baseline=a.baselines)),
     ("sims", lambda a: {} if a.skip_sims else bench_sims()),
+    ("evaluate.compiles", lambda a: _lazy("experiments.bench_compile", "compile_counts")()),
+    ("branin.seed_ratio", lambda a: _lazy("experiments.bench_train", "seed_ratio")("branin")),
+    ("racecar.seed_ratio", lambda a: _lazy("experiments.bench_train", "seed_ratio")("racecar")),
 ]
+
+
+def _lazy(module: str, name: str):
+    """``module.name``, imported when its entry runs (so ``--only`` skips its imports)."""
+    import importlib
+
+    return getattr(importlib.import_module(module), name)
 
 
 def machine() -> dict:

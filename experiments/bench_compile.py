@@ -39,12 +39,13 @@ def compile_counts(system_name: str = "racecar", n_trials: int = 2, grid: int = 
     system = get_system(system_name, **dict(cfg.system_options))
     params, tasks = system.test_set(cfg.test_set, jax.random.PRNGKey(cfg.test_seed), cfg.n_test)
     seeds = list(cfg.seeds)
-    out = dict(system=system_name, runs=int(params.shape[0] * len(seeds)), chunk=256, n_trials=n_trials)
+    out = dict(runs=int(params.shape[0] * len(seeds)), chunk=256, n_trials=n_trials)
     c0, t0 = compile_count(), time.time()
     for seed in range(3):
         evaluate(system, adapters.occam(_untrained_model(system, cfg, seed), cfg.search), params, tasks, seeds,
                  n_trials, progress=False)
-    out["test_set_3_training_seeds"] = dict(compiles=compile_count() - c0, seconds=round(time.time() - t0, 1))
+    out["test_set_3_training_seeds.compiles"] = compile_count() - c0
+    out["test_set_3_training_seeds.s"] = round(time.time() - t0, 1)
     model = _untrained_model(system, cfg, 0)
     c0, t0 = compile_count(), time.time()
     for i in range(grid):
@@ -52,7 +53,8 @@ def compile_counts(system_name: str = "racecar", n_trials: int = 2, grid: int = 
                                      survival_weight=float(i % 3) * 5.0 if system.is_robot else 0.0)
         evaluate(system, adapters.occam(model, search), params[:8], jax.tree.map(lambda x: x[:8], tasks), seeds[:1],
                  n_trials, progress=False)
-    out[f"grid_{grid}_settings"] = dict(compiles=compile_count() - c0, seconds=round(time.time() - t0, 1))
+    out[f"grid_{grid}_settings.compiles"] = compile_count() - c0
+    out[f"grid_{grid}_settings.s"] = round(time.time() - t0, 1)
     return out
 
 

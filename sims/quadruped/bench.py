@@ -1,4 +1,4 @@
-"""Throughput benchmark: ``python -m sims.quadruped.bench [n_robots]``.
+"""Throughput benchmark: ``python -m sims.quadruped.bench [n_robots] [mpc|wls]``.
 
 bench() vmaps ``run_segment`` over ``n_robots`` robots (random training theta, random behaviour
 from ``sample_gains``, random training commands), jits it, makes 2 warm-up calls and times
@@ -36,5 +36,6 @@ def bench(n_robots: int = 64, repeats: int = 1, n_points: int = 1500 * 64, seed:
 
 if __name__ == "__main__":
     a = sys.argv[1:]
-    for key, v in bench(n_robots=int(a[0]) if a else 64).items():
+    opts = {"stance_controller": a[1]} if len(a) > 1 else {}
+    for key, v in bench(n_robots=int(a[0]) if a else 64, **opts).items():
         print(f"{key}: {v}")

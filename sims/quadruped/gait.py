@@ -66,6 +66,7 @@ class CtrlState(NamedTuple):
     f_plan: jax.Array  # (2, 4, 3) MPC ground-reaction forces of its first two steps, world frame
     c_plan: jax.Array  # (4,) bool, feet in contact at the first MPC step
     lam: jax.Array  # (N, 16) last MPC solution (pyramid coordinates), the next solve's warm start
+    cmd: jax.Array  # (3,) rate-limited velocity command the MPC controller follows
 
 
 class Obs(NamedTuple):
@@ -165,6 +166,9 @@ class Tuning(NamedTuple):
     m_vz: float = M.MPCWeights._field_defaults["w_vz"]
     m_alpha: float = M.MPCWeights._field_defaults["alpha"]
     m_inertia: float = 1.0  # scale of the model's composite inertia (mpc.srb_inertia)
+    mpc_level_swing: float = 0.5  # level_swing used with the MPC stance controller
+    mpc_accel: float = 3.0  # m/s^2, rate limit of the linear velocity command (MPC)
+    mpc_yaw_accel: float = 6.0  # rad/s^2, rate limit of the yaw-rate command (MPC)
 
     def mpc_weights(self) -> M.MPCWeights:
         return M.MPCWeights(self.m_rp, self.m_yaw, self.m_xy, self.m_z, self.m_wxy, self.m_wz, self.m_vxy,
@@ -178,10 +182,17 @@ def init_ctrl_state(foot_pos=None, horizon: int = M.HORIZON) -> CtrlState:
         foot_pos = jnp.zeros((4, 2), jnp.float32)
     return CtrlState(clock=jnp.zeros((), jnp.float32), stance=jnp.ones((4,), bool), lift_xy=jnp.asarray(foot_pos),
                      v_int=jnp.zeros((3,), jnp.float32), f_plan=jnp.zeros((2, 4, 3), jnp.float32),
-                     c_plan=jnp.zeros((4,), bool), lam=jnp.zeros((horizon, 16), jnp.float32))
+                     c_plan=jnp.zeros((4,), bool), lam=jnp.zeros((horizon, 16), jnp.float32),
+                     cmd=jnp.zeros((3,), jnp.float32))
 
 
 STANCE_CONTROLLERS = ("mpc", "wls")
+
+
+def ramped_command(command, cstate: CtrlState, ctrl_dt: float, tuning: Tuning):
+    """The command moved toward ``command`` by at most (accel, accel, yaw_accel) x ctrl_dt."""
+    lim = ctrl_dt * jnp.stack([tuning.mpc_accel, tuning.mpc_accel, tuning.mpc_yaw_accel])
+    return cstate.cmd + jnp.clip(jnp.asarray(command, jnp.float32) - cstate.cmd, -lim, lim)
 
 
 def mpc_plan(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float = 0.02, tuning: Tuning = Tuning(),
@@ -202,6 +213,7 @@ def mpc_plan(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float = 0
     side = jnp.asarray(G.SIDE, jnp.float32)
     hip = jnp.asarray(G.HIP_POS, jnp.float32)
     feet = (jax.vmap(leg_fk)(obs.q.reshape(4, 3), side) + hip) @ R_rp.T  # level heading frame
+    command = ramped_command(command, cstate, ctrl_dt, tn)
     v_cmd, wz_cmd = command[:2], command[2]
     nom_xy = jnp.stack([hip[:, 0], side * width / 2.0], axis=1)
     u = v_cmd[None, :] + wz_cmd * jnp.stack([-nom_xy[:, 1], nom_xy[:, 0]], axis=1)
@@ -231,6 +243,9 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     if stance_ctrl == "mpc" and plan:
         cstate = mpc_plan(behaviour, command, obs, cstate, ctrl_dt, tuning, mpc_iters)
     tn = tuning
+    if stance_ctrl == "mpc":  # rate-limited command, swing heights partly levelled
+        command = ramped_command(command, cstate, ctrl_dt, tn)
+        tn = tn._replace(level_swing=tn.mpc_level_swing)
     b = jnp.asarray(behaviour, jnp.float32)
     height_cmd, freq, swing_h, width = b[0], b[1], b[5], b[6]
     gait = snap_gait(b[2:5])
@@ -344,7 +359,7 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
 
     q_des = jnp.where(stance[:, None], q_stance, q_swing)
     return q_des.reshape(12), CtrlState(clock=clock, stance=stance, lift_xy=lift_xy, v_int=v_int, f_plan=f_plan,
-                                        c_plan=c_plan, lam=lam)
+                                        c_plan=c_plan, lam=lam, cmd=command if stance_ctrl == "mpc" else cstate.cmd)
 
 
 def pd_torque(q_des, q, qd, motor_strength):

@@ -38,12 +38,12 @@ HORIZON = 10  # MPC steps per gait cycle
 class MPCWeights(NamedTuple):
     """State weights of the condensed cost (per unit^2) and the force regularisation."""
 
-    w_rp: float = 0.25  # roll, pitch (rad)
-    w_yaw: float = 10.0  # yaw (rad) relative to the integrated command
-    w_xy: float = 2.0  # horizontal position (m) relative to the integrated command
+    w_rp: float = 1.0  # roll, pitch (rad)
+    w_yaw: float = 20.0  # yaw (rad) relative to the integrated command
+    w_xy: float = 3.0  # horizontal position (m) relative to the integrated command
     w_z: float = 50.0  # height (m)
-    w_wxy: float = 0.5  # roll/pitch rate (rad/s)
-    w_wz: float = 0.3  # yaw rate
+    w_wxy: float = 0.2  # roll/pitch rate (rad/s)
+    w_wz: float = 1.0  # yaw rate
     w_vxy: float = 0.2  # horizontal velocity (m/s)
     w_vz: float = 0.1  # vertical velocity
     alpha: float = 4e-5  # force regularisation per N^2 (on the pyramid coordinates)

@@ -101,7 +101,7 @@ class QuadrupedSystem(System):
     decimation: int = 4  # physics steps per control (logging) step (50 Hz)
     policy_decimation: int = 1  # physics steps per gait-controller call (1 = 200 Hz; 4 = the old 50 Hz)
     tuning: C.Tuning = C.Tuning()  # the gait controller's fixed inner-loop constants
-    stance_controller: str = "wls"  # "mpc": model-predictive stance forces (planned every control step); "wls": one-step balance
+    stance_controller: str = "mpc"  # "mpc": model-predictive stance forces (planned every control step); "wls": one-step balance
     mpc_horizon: int = 10  # MPC steps per gait cycle
     mpc_iters: int = 40  # QP iterations per plan (warm-started)
     segment_steps: int = 150  # control steps per adaptation interval (3 s)

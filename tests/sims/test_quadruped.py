@@ -1,6 +1,7 @@
-"""Quadruped simulator tests: walking, payload, friction, standing, batching, crash handling.
+"""Quadruped simulator tests (default model-predictive stance controller): walking in every gait,
+payload, friction, standing, batching, crash handling.
 
-One jitted, vmapped rollout (9 robots x 3 s) is shared by most tests (module fixture), so the
+One jitted, vmapped rollout (13 robots x 3 s) is shared by most tests (module fixture), so the
 slow MJX compile happens once; the per-robot check compiles ``run_segment`` once more.
 """
 import jax
@@ -8,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sims.quadruped import GAITS, NOMINAL_PARAMS, fixed_test_tasks, make_system, snap_gait
+from sims.quadruped import GAIT_NAMES, GAITS, NOMINAL_PARAMS, fixed_test_tasks, make_system, snap_gait
 from sims.quadruped.go1 import TORQUE_LIMIT
 
 NOM = np.asarray(NOMINAL_PARAMS, np.float32)
@@ -17,9 +18,13 @@ ZERO = np.zeros(3, np.float32)
 # rows: nominal walking, +3 kg payload, very low friction, zero command, 5 % motor strength, then
 # nominal robots on four of the paper's test commands
 TRACK = np.array([[1.0, 0.0, 0.0], [0.2, 0.2, 0.0], [0.0, 0.5, 0.0], [0.75, 0.0, 0.3]], np.float32)
-THETAS = np.array([NOM, [3.0, 1.0, 1.0, 0.2], [0.0, 1.0, 0.05, 0.2], NOM, [0.0, 0.05, 1.0, 0.2]] + [NOM] * len(TRACK),
-                  np.float32)
-CMDS = np.concatenate([np.array([FWD, FWD, FWD, ZERO, FWD], np.float32), TRACK])
+# ... then the other four gaits (pronk, bound, pace, gallop; other knobs nominal) at (0.5, 0, 0)
+OTHER_GAITS = (0, 2, 3, 4)
+THETAS = np.array([NOM, [3.0, 1.0, 1.0, 0.2], [0.0, 1.0, 0.05, 0.2], NOM, [0.0, 0.05, 1.0, 0.2]]
+                  + [NOM] * (len(TRACK) + len(OTHER_GAITS)), np.float32)
+CMDS = np.concatenate([np.array([FWD, FWD, FWD, ZERO, FWD], np.float32), TRACK,
+                       np.tile(FWD, (len(OTHER_GAITS), 1))])
+GAIT_ROW = {1: 0} | {g: 5 + len(TRACK) + i for i, g in enumerate(OTHER_GAITS)}
 
 
 @pytest.fixture(scope="module")
@@ -27,18 +32,27 @@ def sysm():
     return make_system()
 
 
+def _gains(sysm):
+    g = np.tile(np.asarray(sysm.nominal_gains, np.float32), (len(THETAS), 1))
+    for gait, row in GAIT_ROW.items():
+        g[row, 2:5] = GAITS[gait]
+    return jnp.asarray(g)
+
+
 @pytest.fixture(scope="module")
 def batch(sysm):
-    g = jnp.asarray(sysm.nominal_gains)
     st = sysm.init_state(NOM, FWD, jax.random.PRNGKey(0))
-    run = jax.jit(jax.vmap(lambda th, c: sysm.rollout(th, g, c, st, jax.random.PRNGKey(0), sysm.segment_steps)))
-    state, log = jax.block_until_ready(run(jnp.asarray(THETAS), jnp.asarray(CMDS)))
+    run = jax.jit(jax.vmap(lambda th, g, c: sysm.rollout(th, g, c, st, jax.random.PRNGKey(0), sysm.segment_steps)))
+    state, log = jax.block_until_ready(run(jnp.asarray(THETAS), _gains(sysm), jnp.asarray(CMDS)))
     return jax.tree.map(np.asarray, state), jax.tree.map(np.asarray, log)
 
 
 def test_interface(sysm):
     assert sysm.name == "quadruped" and sysm.n_gains == 7 and sysm.n_metrics == 5
     assert sysm.history_length == 20 and sysm.history_dim == 18 and sysm.task_dim == 3
+    assert sysm.stance_controller == "mpc"
+    with pytest.raises(ValueError):
+        make_system(stance_controller="pid")
     assert sysm.params.dim == 4 and sysm.params.full.high[3] == 0.5
     assert hash(sysm) == hash(make_system())
     assert fixed_test_tasks().shape == (8, 3)
@@ -124,3 +138,35 @@ def test_nominal_walks_10s(sysm):
     assert 0.3 < float(log.row[50:, 0].mean()) < 0.7
     assert float(np.sqrt(np.mean(np.asarray(log.row[50:, 3]) ** 2))) < 1.0  # no growing roll rocking (rad/s)
     assert float(log.height.min()) > 0.2
+
+
+@pytest.mark.parametrize("gait", [0, 1, 2, 3, 4])
+def test_every_gait_walks(batch, gait):
+    # each of the five gaits (other knobs nominal) walks 3 s from rest at (0.5, 0, 0): no fall,
+    # the trunk stays up (the bound dips to ~0.16 m; a crash is < 0.12 m), and it moves forward
+    # without drifting sideways
+    _, log = batch
+    k = GAIT_ROW[gait]
+    assert not log.crashed[k].any(), GAIT_NAMES[gait]
+    assert log.height[k].min() > 0.15
+    vx, vy = log.row[k, 50:, 0].mean(), log.row[k, 50:, 1].mean()
+    assert vx > 0.1 and abs(vy) < 0.2, (GAIT_NAMES[gait], vx, vy)
+
+
+@pytest.mark.parametrize("gait", [0, 1, 3, 4])
+def test_gait_tracks_forward_speed(batch, gait):
+    # pronk, trot, pace and gallop track 0.5 m/s within 0.2 m/s after the first second (bound
+    # walks but lags: NOTES.md)
+    _, log = batch
+    k = GAIT_ROW[gait]
+    assert abs(log.row[k, 50:, 0].mean() - 0.5) < 0.2, GAIT_NAMES[gait]
+
+
+@pytest.mark.slow
+def test_wls_balance_controller_option_walks():
+    sysm = make_system(stance_controller="wls")
+    g = jnp.asarray(sysm.nominal_gains)
+    st = sysm.init_state(NOM, FWD, jax.random.PRNGKey(0))
+    _, log = jax.jit(lambda s: sysm.rollout(jnp.asarray(NOM), g, jnp.asarray(FWD), s, None, 150))(st)
+    assert not bool(log.crashed[-1])
+    assert 0.3 < float(log.row[50:, 0].mean()) < 0.7

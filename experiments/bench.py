@@ -38,7 +38,7 @@ from sims import get_system
 # extrapolated from them on CPU)
 SIZES = {
     "cpu": dict(dataset_tasks=1500, robots=1024, sim_robots=dict(racecar=1024, quadrotor=1024, quadruped=64),
-                racecar_tasks=50),
+                racecar_tasks=100),
     "gpu": dict(dataset_tasks=1500, robots=8192, sim_robots=dict(racecar=8192, quadrotor=8192, quadruped=8192),
                 racecar_tasks=1500),
 }
@@ -78,19 +78,28 @@ def bench_dataset(name: str, n_tasks: int | None = None, points: int = 64) -> di
 
 
 def bench_racecar_dataset(points: int = 64, baseline: bool = False) -> dict:
-    """The race car's dataset program (pooled lanes, ``RaceCar.run_points``) on ``racecar_tasks``
-    tasks, extrapolated to 1500 tasks; with ``baseline`` also the plain vmapped recipe."""
+    """The race car's dataset program as ``make dataset`` runs it (pooled lanes,
+    ``RaceCar.run_points``; one call per chunk of the config's ``chunk_tasks`` on CPU, one call
+    for everything elsewhere) on ``racecar_tasks`` tasks, extrapolated to 1500 tasks; with
+    ``baseline`` also the plain vmapped recipe."""
     system = get_system("racecar")
     n = sizes()["racecar_tasks"]
-    keys = dataset.task_keys(0, 0, n)
-    out = {"racecar.dataset_tasks_timed": n}
+    chunk = min(n, get_config("racecar").chunk_tasks) if jax.default_backend() == "cpu" else n
+    calls = [dataset.task_keys(0, s, s + chunk) for s in range(0, n - chunk + 1, chunk)]
+    out = {"racecar.dataset_tasks_timed": chunk * len(calls), "racecar.dataset_tasks_per_call": chunk}
     programs = [("", dataset.make_task_generator(system, points))]
     if baseline:
         programs.append(("_vmapped", jax.jit(dataset.make_points(_WithoutRunPoints(system), points))))
     for tag, gen in programs:
-        first, t = timeit(lambda: gen(keys), repeats=1)
-        out[f"racecar.dataset{tag}_1500x64_s"] = t * 1500 / n
-        out[f"racecar.dataset{tag}_compile_s"] = first - t
+        t0 = time.perf_counter()
+        jax.block_until_ready(gen(calls[0]))
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for keys in calls:
+            jax.block_until_ready(gen(keys))
+        t = time.perf_counter() - t0
+        out[f"racecar.dataset{tag}_1500x64_s"] = t * 1500 / (chunk * len(calls))
+        out[f"racecar.dataset{tag}_compile_s"] = first - t / len(calls)
     return out
 
 

@@ -60,7 +60,8 @@ class SegmentCarry(NamedTuple):
     start: jax.Array
 
 
-POOL_LANES = 512  # cars driving at once in run_points
+POOL_LANES = {"cpu": 512}  # cars driving at once in run_points, per backend (default: GPU_POOL_LANES)
+GPU_POOL_LANES = 16384
 POOL_BLOCK = 32  # steps between lane refills in run_points
 
 
@@ -238,7 +239,7 @@ class RaceCar(System):
         return Segment(metrics=metrics, context=ctx, state=sim, crashed=crashed)
 
     def run_points(self, params, gains0, gains1, tasks: trk.Track, states: SimState, keys0=None, keys1=None,
-                   lanes: int = POOL_LANES, block: int = POOL_BLOCK) -> dict:
+                   lanes: int | None = None, block: int = POOL_BLOCK) -> dict:
         """Dataset points: per row j, ``run_initial`` with gains0[j], then ``run_segment`` with
         gains1[j] from where it ended; the same numbers as vmapping the two, faster.
 
@@ -246,11 +247,13 @@ class RaceCar(System):
         ~60..1500 steps, so most lanes idle).  Here ``lanes`` cars drive at once; every
         ``block`` steps, a lane whose segment has ended starts the next one: the measured
         segment of the same point, or the first segment of the next point in the queue.
+        ``lanes`` defaults to ``POOL_LANES`` of the backend.
         Leading axis J on every argument; returns dict(history (J, H, 6), task (J, T),
         crashed (J,) of the first segment, metrics (J, M) of the second).
         """
         del keys0, keys1
         n = params.shape[0]
+        lanes = lanes or POOL_LANES.get(jax.default_backend(), GPU_POOL_LANES)
         n_lanes = min(lanes, n)
         take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
         begin = jax.vmap(self.segment_begin)

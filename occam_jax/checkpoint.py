@@ -115,7 +115,9 @@ class TrainingCheckpoints:
             check_fingerprint(self.directory, meta.get(k), v, f"a training checkpoint ({k})")
         try:
             out = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_to_tree(template))))
-            state = _from_tree(template, out["state"])
+            # host round trip: plain (uncommitted) device arrays, as a fresh state has, so that the
+            # caller's jitted programs are reused instead of compiled again for committed inputs
+            state = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), _from_tree(template, out["state"]))
         except Exception as err:
             raise ValueError(f"training checkpoint {self.directory / str(step)} is corrupt or incomplete "
                              f"({_short(err)}); delete the folder or rerun with --fresh") from None

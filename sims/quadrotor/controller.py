@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import params as P
+from . import params as quad_params
 from .rigid_body import vee
 from .trajectory import Reference
 
@@ -28,10 +28,10 @@ GAIN_HIGH = (20.0, 20.0, 30.0, 20.0, 20.0, 30.0, 600.0, 60.0)
 NOMINAL_GAINS = (6.5, 6.5, 15.0, 6.5, 6.5, 15.0, 544.0, 46.64)
 
 
-def allocation_matrix(k_eta, k_m=P.K_M) -> np.ndarray:
+def allocation_matrix(k_eta, k_m=quad_params.K_M) -> np.ndarray:
     """(4, 4) map from rotor thrusts to [total thrust, Mx, My, Mz] (numpy, static)."""
-    rp = P.ROTOR_POS
-    return np.stack([np.ones(4), rp[:, 1], -rp[:, 0], (k_m / k_eta) * P.ROTOR_DIR])
+    rp = quad_params.ROTOR_POS
+    return np.stack([np.ones(4), rp[:, 1], -rp[:, 0], (k_m / k_eta) * quad_params.ROTOR_DIR])
 
 
 class Command(NamedTuple):
@@ -42,12 +42,12 @@ class Command(NamedTuple):
     force: jax.Array
 
 
-def se3_control(gains, ref: Reference, pos, vel, R, omega, d_hat=None, nominal=P.NOMINAL) -> Command:
+def se3_control(gains, ref: Reference, pos, vel, R, omega, d_hat=None, nominal=quad_params.NOMINAL) -> Command:
     """One evaluation of the SE(3) law with the nominal model; shapes as in the module doc."""
     m_nom = nominal[0]
     J_nom = jnp.asarray(nominal[1:4], pos.dtype)
     kp, kd, kR, kW = gains[0:3], gains[3:6], gains[6], gains[7]
-    F = m_nom * (-kp * (pos - ref.pos) - kd * (vel - ref.vel) + ref.acc + jnp.array([0.0, 0.0, P.GRAVITY]))
+    F = m_nom * (-kp * (pos - ref.pos) - kd * (vel - ref.vel) + ref.acc + jnp.array([0.0, 0.0, quad_params.GRAVITY]))
     if d_hat is not None:
         F = F - d_hat
     u1 = F @ R[:, 2]
@@ -81,7 +81,7 @@ def l1_init(vel) -> L1State:
 
 
 def l1_adapt(
-    l1: L1State, vel, ts: float, a_s: float = -1.0, alpha: float = 0.8, max_force: float = 0.6, mass=P.NOMINAL[0]
+    l1: L1State, vel, ts: float, a_s: float = -1.0, alpha: float = 0.8, max_force: float = 0.6, mass=quad_params.NOMINAL[0]
 ) -> L1State:
     """Piecewise-constant adaptation law + first-order low-pass filter.
 
@@ -101,10 +101,10 @@ def l1_adapt(
     return l1._replace(d_hat=d)
 
 
-def l1_predict(l1: L1State, vel, R, u1, ts: float, a_s: float = -1.0, mass=P.NOMINAL[0]) -> L1State:
+def l1_predict(l1: L1State, vel, R, u1, ts: float, a_s: float = -1.0, mass=quad_params.NOMINAL[0]) -> L1State:
     """Propagate the predictor over one hold Ts (exact for constant inputs):
     dv_hat/dt = g_vec + (R e3 u1 + d_hat)/m + a_s (v_hat - v)."""
-    drive = jnp.array([0.0, 0.0, -P.GRAVITY]) + (R[:, 2] * u1 + l1.d_hat) / mass
+    drive = jnp.array([0.0, 0.0, -quad_params.GRAVITY]) + (R[:, 2] * u1 + l1.d_hat) / mass
     ea = np.exp(a_s * ts)
     phi = (ea - 1.0) / a_s
     # e' = a_s e + (drive - dv/dt); treat v as held: v_hat(Ts) = v + e^{a Ts} e + Phi drive

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from . import params as P
+from . import params as quad_params
 from ..geometry import quat_to_rot
 from .rigid_body import Body
 
@@ -28,7 +28,7 @@ def mjcf(dt: float = 0.01, integrator: str = "RK4") -> str:
     triangle inequality that MuJoCo's compiler checks, so it cannot be written here)."""
     sites = "\n".join(
         f'      <site name="rotor{i}" pos="{x:.9f} {y:.9f} 0" size="0.005"/>'
-        for i, (x, y, _) in enumerate(P.ROTOR_POS)
+        for i, (x, y, _) in enumerate(quad_params.ROTOR_POS)
     )
     motors = "\n".join(
         f'    <motor name="thrust{i}" site="rotor{i}" gear="0 0 1 0 0 0"/>' for i in range(4)
@@ -36,14 +36,14 @@ def mjcf(dt: float = 0.01, integrator: str = "RK4") -> str:
     return f"""
 <mujoco model="crazyflie">
   <compiler autolimits="true" inertiafromgeom="false"/>
-  <option timestep="{dt}" integrator="{integrator}" gravity="0 0 {-P.GRAVITY}">
+  <option timestep="{dt}" integrator="{integrator}" gravity="0 0 {-quad_params.GRAVITY}">
     <flag contact="disable" constraint="disable" eulerdamp="disable" spring="disable" damper="disable"
           frictionloss="disable" limit="disable" equality="disable" warmstart="disable"/>
   </option>
   <worldbody>
     <body name="quad" pos="0 0 0">
       <freejoint name="root"/>
-      <inertial pos="0 0 0" mass="{P.NOMINAL[0]}" diaginertia="2e-5 2e-5 3e-5"/>
+      <inertial pos="0 0 0" mass="{quad_params.NOMINAL[0]}" diaginertia="2e-5 2e-5 3e-5"/>
 {sites}
       <site name="com" pos="0 0 0" size="0.005"/>
     </body>

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from ..geometry import quat_mul, quat_to_rot
-from . import params as P
+from . import params as quad_params
 
 
 class Body(NamedTuple):
@@ -29,7 +29,7 @@ def vee(S):
 
 
 # ----------------------------------------------------------------------------- motors
-def motor_substep(w0, w_cmd, h, tau=P.TAU_MOTOR):
+def motor_substep(w0, w_cmd, h, tau=quad_params.TAU_MOTOR):
     """Exact first-order lag over a hold of length ``h`` for constant command ``w_cmd``.
 
     Returns (w1, mean_w2): the rotor speeds (4,) at the end of the hold and the exact
@@ -44,10 +44,10 @@ def motor_substep(w0, w_cmd, h, tau=P.TAU_MOTOR):
     return w1, mean_w2
 
 
-def rotor_wrench(mean_w2, k_eta, k_m=P.K_M):
+def rotor_wrench(mean_w2, k_eta, k_m=quad_params.K_M):
     """Body-frame thrust (4,) per rotor and yaw torque () from mean squared rotor speeds (4,)."""
     thrusts = k_eta * mean_w2
-    yaw_torque = jnp.sum(jnp.asarray(P.ROTOR_DIR, mean_w2.dtype) * k_m * mean_w2)
+    yaw_torque = jnp.sum(jnp.asarray(quad_params.ROTOR_DIR, mean_w2.dtype) * k_m * mean_w2)
     return thrusts, yaw_torque
 
 
@@ -59,9 +59,9 @@ def aero_wrench(body: Body, rotor_speeds):
     """
     R = quat_to_rot(body.quat)
     vb = R.T @ body.vel
-    rp = jnp.asarray(P.ROTOR_POS, vb.dtype)  # (4, 3)
-    cd = jnp.asarray(P.C_DRAG, vb.dtype)
-    kd = jnp.asarray([P.K_D, P.K_D, P.K_Z], vb.dtype)
+    rp = jnp.asarray(quad_params.ROTOR_POS, vb.dtype)  # (4, 3)
+    cd = jnp.asarray(quad_params.C_DRAG, vb.dtype)
+    kd = jnp.asarray([quad_params.K_D, quad_params.K_D, quad_params.K_Z], vb.dtype)
     drag = -jnp.linalg.norm(vb) * cd * vb
     local = vb[None, :] + jnp.cross(body.omega[None, :], rp)  # (4, 3)
     h = -rotor_speeds[:, None] * kd[None, :] * local  # (4, 3)
@@ -74,7 +74,7 @@ def aero_wrench(body: Body, rotor_speeds):
 def body_derivative(body: Body, force_b, moment_b, mass, inertia):
     """Newton-Euler time derivative with a constant body-frame wrench; inertia (3,) principal."""
     R = quat_to_rot(body.quat)
-    acc = R @ force_b / mass + jnp.array([0.0, 0.0, -P.GRAVITY])
+    acc = R @ force_b / mass + jnp.array([0.0, 0.0, -quad_params.GRAVITY])
     qdot = 0.5 * quat_mul(body.quat, jnp.concatenate([jnp.zeros(1), body.omega]))
     Jw = inertia * body.omega
     wdot = (moment_b - jnp.cross(body.omega, Jw)) / inertia
@@ -83,7 +83,7 @@ def body_derivative(body: Body, force_b, moment_b, mass, inertia):
 
 def thrust_wrench(thrusts, yaw_torque):
     """Per-rotor thrust (4,) along body z and yaw torque () -> body force (3,), moment (3,)."""
-    rp = jnp.asarray(P.ROTOR_POS, thrusts.dtype)
+    rp = jnp.asarray(quad_params.ROTOR_POS, thrusts.dtype)
     force = jnp.array([0.0, 0.0, 1.0]) * jnp.sum(thrusts)
     moment = jnp.array([jnp.sum(rp[:, 1] * thrusts), -jnp.sum(rp[:, 0] * thrusts), yaw_torque])
     return force, moment

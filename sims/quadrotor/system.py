@@ -15,10 +15,10 @@ import numpy as np
 from occam_jax.system import Box, Context, ParamSpace, Segment, System
 
 from ..geometry import euler_rpy, quat_to_rot
-from . import controller as C
-from . import params as P
-from . import rigid_body as RB
-from . import trajectory as T
+from . import controller as ctrl
+from . import params as quad_params
+from . import rigid_body
+from . import trajectory
 
 METRIC_NAMES = ("position_error", "yaw_error", "pitch_roll", "thrust", "survived")
 HISTORY_NAMES = ("pos_err_x", "pos_err_y", "pos_err_z", "vel_x", "vel_y", "vel_z", "yaw", "yaw_rate", "cmd_thrust")
@@ -32,9 +32,9 @@ class QuadState(NamedTuple):
     t: () trajectory time s (continues across segments);  crashed: () bool, sticky.
     """
 
-    body: RB.Body
+    body: rigid_body.Body
     rotor_speeds: jax.Array
-    l1: C.L1State
+    l1: ctrl.L1State
     t: jax.Array
     crashed: jax.Array
 
@@ -50,7 +50,7 @@ class StepLog(NamedTuple):
     crashed: jax.Array
 
 
-_sample_task = jax.jit(T.sample_task, static_argnums=1)
+_sample_task = jax.jit(trajectory.sample_task, static_argnums=1)
 
 
 def _finite_tree(tree):
@@ -62,10 +62,10 @@ class QuadrotorSystem(System):
     """Crazyflie tracking 3-D ellipses; theta = [m, Ixx, Iyy, Izz, k_eta]; 8 SE(3) gains."""
 
     name: str = "quadrotor"
-    params: ParamSpace = P.PARAM_SPACE
-    gain_names: tuple[str, ...] = C.GAIN_NAMES
-    gains: Box = Box(low=C.GAIN_LOW, high=C.GAIN_HIGH)
-    nominal_gains: tuple[float, ...] = C.NOMINAL_GAINS
+    params: ParamSpace = quad_params.PARAM_SPACE
+    gain_names: tuple[str, ...] = ctrl.GAIN_NAMES
+    gains: Box = Box(low=ctrl.GAIN_LOW, high=ctrl.GAIN_HIGH)
+    nominal_gains: tuple[float, ...] = ctrl.NOMINAL_GAINS
     metric_names: tuple[str, ...] = METRIC_NAMES
     invert_metrics: tuple[bool, ...] = (True, True, True, True, False)
     cost_weights: tuple[float, ...] = (0.5, 0.1, 0.3, 0.1, 0.0)
@@ -88,7 +88,7 @@ class QuadrotorSystem(System):
     task_max_freq: float = 0.7  # training ellipses: freq ~ U[0, task_max_freq)^3 Hz
     l1_a: float = -1.0  # Hurwitz predictor pole (1/s)
     l1_alpha: float = 0.8  # low-pass filter coefficient per control step
-    l1_max_force: float = 2.0 * P.NOMINAL[0] * P.GRAVITY  # projection bound on |d_hat| (N)
+    l1_max_force: float = 2.0 * quad_params.NOMINAL[0] * quad_params.GRAVITY  # projection bound on |d_hat| (N)
 
     def __post_init__(self):
         if self.controller not in ("se3", "l1"):
@@ -106,11 +106,11 @@ class QuadrotorSystem(System):
     # ------------------------------------------------------------------ tasks and state
     @property
     def nominal_params(self) -> np.ndarray:
-        return np.asarray(P.NOMINAL, np.float32)
+        return np.asarray(quad_params.NOMINAL, np.float32)
 
-    def test_tasks(self) -> T.EllipseTask:
+    def test_tasks(self) -> trajectory.EllipseTask:
         """Every test vehicle flies each of the fixed test ellipses."""
-        return T.fixed_test_tasks()
+        return trajectory.fixed_test_tasks()
 
     def test_set_names(self) -> tuple[str, ...]:
         return ("ood", "in_distribution", "hummingbird")
@@ -120,22 +120,22 @@ class QuadrotorSystem(System):
         the nominal Crazyflie plus ``n - 1`` vehicles at nominal + U[0, 0.05) of the normalised training
         box, keeping only those that pass the hover rule; ``hummingbird``: that vehicle alone."""
         if name == "ood":
-            return np.concatenate([super().test_params("ood", key, n - 1), np.asarray([P.HUMMINGBIRD], np.float32)])
+            return np.concatenate([super().test_params("ood", key, n - 1), np.asarray([quad_params.HUMMINGBIRD], np.float32)])
         if name == "in_distribution":
             lo, hi = (np.asarray(b) for b in self.params.train.arrays())
-            u = (np.asarray(P.NOMINAL) - lo) / (hi - lo) + 0.05 * np.asarray(jax.random.uniform(key, (n - 1, 5)))
+            u = (np.asarray(quad_params.NOMINAL) - lo) / (hi - lo) + 0.05 * np.asarray(jax.random.uniform(key, (n - 1, 5)))
             near = lo + np.clip(u, 0.0, 1.0) * (hi - lo)
-            near = near[np.asarray(P.can_hover(near))]
-            return np.concatenate([np.asarray([P.NOMINAL]), near]).astype(np.float32)
+            near = near[np.asarray(quad_params.can_hover(near))]
+            return np.concatenate([np.asarray([quad_params.NOMINAL]), near]).astype(np.float32)
         if name == "hummingbird":
-            return np.asarray([P.HUMMINGBIRD], np.float32)
+            return np.asarray([quad_params.HUMMINGBIRD], np.float32)
         return super().test_params(name, key, n)
 
     def baseline_variants(self) -> dict:
         """L1-adaptive: the nominal gains on the controller with the L1 force estimator."""
         return {} if self.controller == "l1" else {"L1-adaptive": dataclasses.replace(self, controller="l1")}
 
-    def sample_task(self, key) -> T.EllipseTask:
+    def sample_task(self, key) -> trajectory.EllipseTask:
         """Training ellipse (the original's distribution; with max_freq 0.7 most draws need more
         acceleration than a Crazyflie has, see NOTES.md)."""
         return _sample_task(key, self.task_max_freq)
@@ -144,13 +144,13 @@ class QuadrotorSystem(System):
         """At the origin, level, at rest, rotors at the NOMINAL hover speed (1788.5 rad/s, as the
         original), trajectory clock at t = 0 (the reference starts at centre + [rx, 0, 0])."""
         del params, task, key
-        w = P.hover_speed(P.NOMINAL[0], P.NOMINAL[4])
+        w = quad_params.hover_speed(quad_params.NOMINAL[0], quad_params.NOMINAL[4])
         z3 = jnp.zeros(3, jnp.float32)
-        body = RB.Body(pos=z3, quat=jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32), vel=z3, omega=z3)
+        body = rigid_body.Body(pos=z3, quat=jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32), vel=z3, omega=z3)
         return QuadState(
             body=body,
             rotor_speeds=jnp.full((4,), w, jnp.float32),
-            l1=C.l1_init(z3),
+            l1=ctrl.l1_init(z3),
             t=jnp.zeros((), jnp.float32),
             crashed=jnp.zeros((), bool),
         )
@@ -161,36 +161,36 @@ class QuadrotorSystem(System):
         h = self.dt
         mass, inertia, k_eta = params[0], params[1:4], params[4]
         if self.backend == "mjx":
-            from . import model as M
+            from . import model as mjx_model
 
-            mj = M.robot_model(params, self.dt)
+            mj = mjx_model.robot_model(params, self.dt)
 
             def sub(body, w, w_cmd):
-                w1, mw2 = RB.motor_substep(w, w_cmd, h)
-                thrusts, yaw = RB.rotor_wrench(mw2, k_eta)
+                w1, mw2 = rigid_body.motor_substep(w, w_cmd, h)
+                thrusts, yaw = rigid_body.rotor_wrench(mw2, k_eta)
                 if self.aero:
-                    fa, ma = RB.aero_wrench(body, jnp.sqrt(mw2))
-                    body = M.mjx_step(mj, body, thrusts, yaw, fa, ma, dt=self.dt)
+                    fa, ma = rigid_body.aero_wrench(body, jnp.sqrt(mw2))
+                    body = mjx_model.mjx_step(mj, body, thrusts, yaw, fa, ma, dt=self.dt)
                 else:
-                    body = M.mjx_step(mj, body, thrusts, yaw, dt=self.dt)
+                    body = mjx_model.mjx_step(mj, body, thrusts, yaw, dt=self.dt)
                 return body, w1
 
         else:
 
             def sub(body, w, w_cmd):
-                w1, mw2 = RB.motor_substep(w, w_cmd, h)
-                thrusts, yaw = RB.rotor_wrench(mw2, k_eta)
-                fr, mr = RB.thrust_wrench(thrusts, yaw)
+                w1, mw2 = rigid_body.motor_substep(w, w_cmd, h)
+                thrusts, yaw = rigid_body.rotor_wrench(mw2, k_eta)
+                fr, mr = rigid_body.thrust_wrench(thrusts, yaw)
                 if self.aero:
                     ws = jnp.sqrt(mw2)
 
                     def wrench(b):
-                        fa, ma = RB.aero_wrench(b, ws)
+                        fa, ma = rigid_body.aero_wrench(b, ws)
                         return fr + fa, mr + ma
 
                 else:
                     wrench = lambda b: (fr, mr)
-                return RB.analytic_step(body, wrench, mass, inertia, h), w1
+                return rigid_body.analytic_step(body, wrench, mass, inertia, h), w1
 
         def advance(body, w, w_cmd):
             if self.n_substeps == 1:
@@ -215,25 +215,25 @@ class QuadrotorSystem(System):
         ts = self.ctrl_dt
         use_l1 = self.controller == "l1"
         keys = jax.random.split(key, n_steps)
-        worst = jnp.asarray([self.crash_pos_error, jnp.pi, jnp.pi / 2, 4 * P.NOMINAL[4] * P.ROTOR_SPEED_MAX**2],
+        worst = jnp.asarray([self.crash_pos_error, jnp.pi, jnp.pi / 2, 4 * quad_params.NOMINAL[4] * quad_params.ROTOR_SPEED_MAX**2],
                             jnp.float32)
 
         def step(s: QuadState, k):
             b = s.body
-            ref = T.reference(task, s.t)
+            ref = trajectory.reference(task, s.t)
             R = quat_to_rot(b.quat)
-            l1 = C.l1_adapt(s.l1, b.vel, ts, self.l1_a, self.l1_alpha, self.l1_max_force) if use_l1 else s.l1
-            cmd = C.se3_control(gains, ref, b.pos, b.vel, R, b.omega, l1.d_hat if use_l1 else None)
-            w_cmd = jnp.clip(cmd.rotor_speeds, P.ROTOR_SPEED_MIN, P.ROTOR_SPEED_MAX)
+            l1 = ctrl.l1_adapt(s.l1, b.vel, ts, self.l1_a, self.l1_alpha, self.l1_max_force) if use_l1 else s.l1
+            cmd = ctrl.se3_control(gains, ref, b.pos, b.vel, R, b.omega, l1.d_hat if use_l1 else None)
+            w_cmd = jnp.clip(cmd.rotor_speeds, quad_params.ROTOR_SPEED_MIN, quad_params.ROTOR_SPEED_MAX)
             nb, w = advance(b, s.rotor_speeds, w_cmd)
             if self.motor_noise_std > 0:
                 w = w + self.motor_noise_std * jax.random.normal(k, w.shape, w.dtype)
-            w = jnp.clip(w, P.ROTOR_SPEED_MIN, P.ROTOR_SPEED_MAX)
+            w = jnp.clip(w, quad_params.ROTOR_SPEED_MIN, quad_params.ROTOR_SPEED_MAX)
             if use_l1:
                 # predictor input: the thrust the CLIPPED command produces in the nominal model,
                 # so rotor saturation is not mistaken for a disturbance (anti-windup)
-                u1_sat = P.NOMINAL[4] * jnp.sum(w_cmd**2)
-                l1 = C.l1_predict(l1, b.vel, R, u1_sat, ts, self.l1_a)
+                u1_sat = quad_params.NOMINAL[4] * jnp.sum(w_cmd**2)
+                l1 = ctrl.l1_predict(l1, b.vel, R, u1_sat, ts, self.l1_a)
 
             # log (pre-step state and its command)
             err = b.pos - ref.pos
@@ -268,7 +268,7 @@ class QuadrotorSystem(System):
         advance = self._physics(params)
 
         def step(s: QuadState, w_cmd):
-            w_cmd = jnp.clip(w_cmd, P.ROTOR_SPEED_MIN, P.ROTOR_SPEED_MAX)
+            w_cmd = jnp.clip(w_cmd, quad_params.ROTOR_SPEED_MIN, quad_params.ROTOR_SPEED_MAX)
             b, w = advance(s.body, s.rotor_speeds, w_cmd)
             s = s._replace(body=b, rotor_speeds=w, t=s.t + self.ctrl_dt)
             return s, (b.pos, b.vel, w)

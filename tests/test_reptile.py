@@ -9,7 +9,7 @@ from occam_jax.baselines.reptile import (ReptileConfig, ReptileModel, ReptileNet
                                          inner_masks, make_meta_step, make_reptile_train, reptile,
                                          reptile_model_config)
 from occam_jax.model import ModelConfig, Scalers
-from occam_jax.search import SearchConfig
+from occam_jax.search import SearchConfig, candidates
 from occam_jax.system import Context
 from occam_jax.train import TrainData
 
@@ -81,10 +81,23 @@ def test_zero_inner_steps_keep_the_meta_initialisation(tiny):
         s = observe(s, x[i], jnp.abs(y[i]), True, None)
     key = jax.random.PRNGKey(3)
     g, _, info = jax.jit(ad.propose)(s, ctx, key)
-    cands = jax.random.uniform(key, (64, 2))
-    reward = net.apply({"params": params}, cands, jnp.zeros((64, 0)), jnp.zeros((64, 0))) @ jnp.array([-1.0, 0.5])
+    cands, ok = candidates(key, 2, jnp.zeros((ad.search.n_previous, 2)), jnp.zeros(ad.search.n_previous, bool),
+                           ad.search)
+    assert int(ok.sum()) == 64  # uniform candidates only (the benchmark runners' search)
+    n = cands.shape[0]
+    reward = net.apply({"params": params}, cands, jnp.zeros((n, 0)), jnp.zeros((n, 0))) @ jnp.array([-1.0, 0.5])
+    reward = jnp.where(ok, reward, -jnp.inf)
     np.testing.assert_allclose(float(info.mean_reward), float(reward.max()), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(g), np.asarray(cands[jnp.argmax(reward)]))
+    # guaranteed candidates: a previously run gain is among them, so the proposal scores at least as well
+    best_grid = jnp.stack(jnp.meshgrid(jnp.linspace(0, 1, 41), jnp.linspace(0, 1, 41)), -1).reshape(-1, 2)
+    r_grid = net.apply({"params": params}, best_grid, jnp.zeros((1681, 0)), jnp.zeros((1681, 0))) @ jnp.array([-1.0,
+                                                                                                           0.5])
+    g_star = best_grid[jnp.argmax(r_grid)]
+    adg = reptile(model, SearchConfig(n_samples=1), n_trials=4, inner_steps=0, guaranteed=True)
+    sg = jax.jit(adg.observe)(adg.init(ctx), g_star, jnp.ones(2), False, None)  # a crashed run still counts
+    _, _, info_g = jax.jit(adg.propose)(sg, ctx, key)
+    assert float(info_g.mean_reward) >= float(r_grid.max()) - 1e-6
 
 
 def test_inner_steps_equal_hand_written_adam(tiny):

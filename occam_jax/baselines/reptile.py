@@ -29,7 +29,7 @@ import optax
 from flax import struct
 
 from occam_jax.model import MLP, ModelConfig, Scalers
-from occam_jax.search import AdaptInfo, SearchConfig
+from occam_jax.search import AdaptInfo, SearchConfig, candidates
 from occam_jax.system import Context
 from occam_jax.train import TrainData
 
@@ -287,17 +287,25 @@ class ReptileState:
     trial: jax.Array  # () int32, observe() calls so far
     cur_task: jax.Array  # (T,) context of the last proposal
     cur_history: jax.Array  # (H*D,)
+    previous: jax.Array  # (K, G) ring buffer of the in-box gains run so far (guaranteed candidates)
+    previous_valid: jax.Array  # (K,) bool
+    n_previous: jax.Array  # () int32
 
 
 @struct.dataclass
 class ReptileAdapter:
-    """Re-adapt from the meta-initialisation on all valid data every trial; greedy mean-reward search."""
+    """Re-adapt from the meta-initialisation on all valid data every trial; greedy mean-reward search.
+
+    Candidates: ``search.n_samples`` uniform gains, plus (``guaranteed=True``, the authors' robot
+    runners) the previous gains and ``search.n_jitter`` jittered copies of each.
+    """
 
     model: ReptileModel
     inner_lr: jax.Array  # () traced: one compiled program serves every learning rate
     n_buffer: int = struct.field(pytree_node=False, default=20)
-    n_samples: int = struct.field(pytree_node=False, default=2048)
     inner_steps: int = struct.field(pytree_node=False, default=10)
+    search: SearchConfig = struct.field(pytree_node=False, default=SearchConfig().static())  # sizes only
+    guaranteed: bool = struct.field(pytree_node=False, default=False)
 
     def init(self, context: Context, key=None) -> ReptileState:
         del key
@@ -308,6 +316,8 @@ class ReptileAdapter:
             gains=jnp.zeros((N, c.gain_dim)), task=jnp.zeros((N, c.task_dim)),
             history=jnp.zeros((N, hist.shape[-1])), y=jnp.zeros((N, c.n_metrics)), valid=jnp.zeros((N,), bool),
             count=jnp.zeros((), jnp.int32), trial=jnp.zeros((), jnp.int32), cur_task=task, cur_history=hist,
+            previous=jnp.zeros((self.search.n_previous, c.gain_dim)),
+            previous_valid=jnp.zeros((self.search.n_previous,), bool), n_previous=jnp.zeros((), jnp.int32),
         )
 
     def adapted_params(self, state: ReptileState):
@@ -322,11 +332,12 @@ class ReptileAdapter:
         task = jnp.where(ok, task, state.cur_task)
         hist = jnp.where(ok, hist, state.cur_history)
         params = self.adapted_params(state)
-        cands = jax.random.uniform(key, (self.n_samples, self.model.config.gain_dim))
+        cands, valid = candidates(key, self.model.config.gain_dim, state.previous,
+                                  state.previous_valid & self.guaranteed, self.search)
         latent = self.model.net.apply({"params": params}, hist, method=ReptileNet.encode)
         pred = self.model.net.apply({"params": params}, cands, task, latent, method=ReptileNet.head)
         reward = pred @ jnp.asarray(self.model.config.cost_weights, pred.dtype)
-        reward = jnp.where(jnp.isfinite(reward), reward, -jnp.inf)
+        reward = jnp.where(valid & jnp.isfinite(reward), reward, -jnp.inf)
         best = jnp.argmax(reward)
         z = jnp.zeros((), jnp.float32)
         info = AdaptInfo(score=reward[best], mean_reward=reward[best], std_reward=z, beta=z,
@@ -339,12 +350,17 @@ class ReptileAdapter:
         g_ok = jnp.all(jnp.isfinite(gains_unit) & (gains_unit >= -1e-6) & (gains_unit <= 1 + 1e-6))
         ok = jnp.asarray(valid, bool) & g_ok & jnp.all(jnp.isfinite(y))
         slot = state.count % self.n_buffer
+        g = jnp.where(g_ok, jnp.clip(gains_unit, 0.0, 1.0), 0.5)
 
         def put(buf, x):
             return buf.at[slot].set(jnp.where(ok, x, buf[slot]))
 
+        k = state.n_previous % self.search.n_previous
         return state.replace(
-            gains=put(state.gains, jnp.clip(jnp.nan_to_num(gains_unit), 0.0, 1.0)),
+            previous=state.previous.at[k].set(jnp.where(g_ok, g, state.previous[k])),
+            previous_valid=state.previous_valid.at[k].set(state.previous_valid[k] | g_ok),
+            n_previous=state.n_previous + g_ok.astype(jnp.int32),
+            gains=put(state.gains, g),
             task=put(state.task, state.cur_task),
             history=put(state.history, state.cur_history),
             y=put(state.y, jnp.nan_to_num(y)),
@@ -355,16 +371,18 @@ class ReptileAdapter:
 
 
 def reptile(model: ReptileModel, search_cfg: SearchConfig = SearchConfig(), n_trials: int = 20, *,
-            inner_steps: int | None = None, inner_lr: float | None = None) -> ReptileAdapter:
-    """The Reptile adapter: a buffer of ``n_trials`` observations, ``search_cfg.n_samples`` uniform
-    candidates; inner steps and learning rate default to the model's training settings."""
+            inner_steps: int | None = None, inner_lr: float | None = None, guaranteed: bool = False) -> ReptileAdapter:
+    """The Reptile adapter: a buffer of ``n_trials`` observations and ``search_cfg``'s candidate sizes
+    (its beta and survival settings do not apply: the score is the mean reward); inner steps and
+    learning rate default to the model's training settings.  ``guaranteed=True`` adds the previous
+    gains and jittered copies to the candidates (the authors' robot runners; their benchmark
+    runners searched uniform candidates only)."""
     if n_trials < 1:
         raise ValueError(f"n_trials must be >= 1, got {n_trials}")
-    if search_cfg.n_samples < 1:
-        raise ValueError(f"search_cfg.n_samples must be >= 1, got {search_cfg.n_samples}")
     cfg = model.train_config
     steps = cfg.inner_steps if inner_steps is None else inner_steps
     if steps < 0:
         raise ValueError(f"inner_steps must be >= 0, got {steps}")
-    return ReptileAdapter(model=model, n_buffer=n_trials, n_samples=search_cfg.n_samples, inner_steps=steps,
+    return ReptileAdapter(model=model, n_buffer=n_trials, inner_steps=steps, search=search_cfg.static(),
+                          guaranteed=guaranteed,
                           inner_lr=jnp.asarray(cfg.inner_lr if inner_lr is None else inner_lr, jnp.float32))

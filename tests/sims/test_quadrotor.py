@@ -4,6 +4,7 @@ MJX-vs-analytic agreement, L1 sign/frame, samplers, and (optional) rotorpy agree
 MJX compiles are slow on CPU, so the jitted functions are module-scope fixtures shared by tests.
 """
 import copy
+import dataclasses
 import math
 
 import jax
@@ -233,7 +234,9 @@ def test_system_description_and_registry():
     from sims import get_system
 
     s = get_system("quadrotor")
-    assert s.name == "quadrotor" and hash(s) == hash(make_system())
+    # the registry adds the fixed reporting normaliser to the module's system
+    assert s.name == "quadrotor" and s.normaliser is not None
+    assert hash(dataclasses.replace(s, normaliser=None)) == hash(make_system())
     assert s.n_gains == 8 and s.gains.dim == 8 and len(s.nominal_gains) == 8
     assert s.gains.contains(np.array(s.nominal_gains))
     assert s.metric_names == ("position_error", "yaw_error", "pitch_roll", "thrust", "survived")

@@ -10,9 +10,10 @@ reward ``r . y_scaled``, standardised the same way.
 Meta-objective per step, over ``task_batch`` tasks drawn with replacement from the n training
 tasks, each with m valid points::
 
-    sum_tasks  -MLL_avg / (B m)  +  prior_factor * (1/sqrt(n) + 1/(n m)) * KL / B
+    sum_tasks  -MLL_avg / B  +  prior_factor * (1/sqrt(n) + 1/(n m)) * KL / B
 
-``MLL_avg`` is the task's exact log marginal likelihood divided by m, and ``KL`` is
+``MLL_avg`` is the task's exact log marginal likelihood divided by m (``mll_divide_twice``
+divides it by m once more, as the reference implementation's loss does), and ``KL`` is
 ``KL(prior at X || hyper-prior at X)`` on a measurement set X of ``n_kl`` points: up to half of
 them drawn (without replacement) from the task's inputs, the rest uniform over the gain box.  The
 hyper-prior is a zero-mean GP with squared-exponential kernel, lengthscale 0.2 and output scale
@@ -70,6 +71,9 @@ class FPACOHConfig:
     prior_jitter: float = 1e-3
     kl_jitter: float = 1e-4  # added to the learned prior's covariance at the measurement set (float32)
     noise_floor: float = 1e-3
+    # True: the MLL term of f-pacoh-torch's loss, whose per-point log-likelihood is divided by m once
+    # more (-MLL / (B m^2)); False: the F-PACOH objective's per-point average (-MLL / (B m))
+    mll_divide_twice: bool = False
 
     def __post_init__(self):
         if len(self.cost_weights) != len(self.invert_metrics) or not self.cost_weights:
@@ -217,7 +221,10 @@ def task_loss(model: FPACOHModel, x, t, mask, key, n_tasks: int):
     cov_q = K_all[P:, P:] + cfg.kl_jitter * jnp.eye(cfg.n_kl)
     kl = functional_kl(mean_all[P:], cov_q, x_kl, cfg.prior_lengthscale, cfg.prior_outputscale, cfg.prior_jitter)
     B = cfg.task_batch
-    return -(lml / m) / (B * m) + cfg.prior_factor * (1.0 / math.sqrt(n_tasks) + 1.0 / (n_tasks * m)) * kl / B
+    mll = lml / m  # per-point average
+    if cfg.mll_divide_twice:
+        mll = mll / m
+    return -mll / B + cfg.prior_factor * (1.0 / math.sqrt(n_tasks) + 1.0 / (n_tasks * m)) * kl / B
 
 
 def make_fpacoh_train(cfg: FPACOHConfig) -> Callable:

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from occam_jax.sharding import map_sharded, pad_leading
+from occam_jax.sharding import map_sharded
 from occam_jax.system import System
 
 
@@ -119,13 +119,12 @@ def evaluate(system: System, adapter, params, tasks, seeds, n_trials: int, chunk
         batch["schedule"] = rep(param_schedules)
     n = R * S
     size = min(chunk, n)
-    size += (-size) % jax.device_count()
     fn = batched_episode(system, n_trials)
     parts = []
     with tqdm(total=n, desc=desc, unit="run", disable=not progress) as bar:
         for start in range(0, n, size):
-            part, m = pad_leading(jax.tree.map(lambda x: x[start: start + size], batch), size)
-            parts.append(jax.tree.map(lambda x: x[:m], map_sharded(lambda b: fn(adapter, b), part)))
-            bar.update(m)
+            part = jax.tree.map(lambda x: x[start: start + size], batch)
+            parts.append(map_sharded(fn, part, size=size, shared=adapter))
+            bar.update(len(part["params"]))
     out = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
     return jax.tree.map(lambda x: x.reshape((R, S) + x.shape[1:]), out)

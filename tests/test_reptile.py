@@ -71,33 +71,28 @@ def test_zero_inner_steps_keep_the_meta_initialisation(tiny):
     e = jnp.zeros((7, 0))
     out = jax.jit(lambda p: adapt_params(net, p, x, e, e, y, jnp.ones((0, 7), bool), 1e-2))(params)
     close(out, params, atol=0.0)
-    # the adapter with zero inner steps proposes the meta-initialisation's best candidate after observations
+    # with zero inner steps the adapter proposes the meta-initialisation's best candidate after
+    # observations; guaranteed candidates include a previously run gain (here the meta-init's best
+    # point on a fine grid, run by a crashed trial), so the proposal scores at least as well
+    apply = jax.jit(lambda g: net.apply({"params": params}, g, jnp.zeros(g.shape[:1] + (0,)),
+                                        jnp.zeros(g.shape[:1] + (0,))) @ jnp.array([-1.0, 0.5]))
+    grid = jnp.stack(jnp.meshgrid(jnp.linspace(0, 1, 41), jnp.linspace(0, 1, 41)), -1).reshape(-1, 2)
+    r_grid = apply(grid)
     model = ReptileModel(params, identity_scalers(), cfg, ReptileConfig())
-    ad = reptile(model, SearchConfig(n_samples=64), n_trials=4, inner_steps=0)
+    ad = reptile(model, SearchConfig(n_samples=16, n_previous=4), n_trials=4, inner_steps=0, guaranteed=True)
     ctx = Context(jnp.zeros((0, 0)), jnp.zeros((0,)))
     observe = jax.jit(ad.observe)
-    s = ad.init(ctx)
+    s = observe(ad.init(ctx), grid[jnp.argmax(r_grid)], jnp.ones(2), False, None)
     for i in range(3):
         s = observe(s, x[i], jnp.abs(y[i]), True, None)
     key = jax.random.PRNGKey(3)
     g, _, info = jax.jit(ad.propose)(s, ctx, key)
-    cands, ok = candidates(key, 2, jnp.zeros((ad.search.n_previous, 2)), jnp.zeros(ad.search.n_previous, bool),
-                           ad.search)
-    assert int(ok.sum()) == 64  # uniform candidates only (the benchmark runners' search)
-    n = cands.shape[0]
-    reward = net.apply({"params": params}, cands, jnp.zeros((n, 0)), jnp.zeros((n, 0))) @ jnp.array([-1.0, 0.5])
-    reward = jnp.where(ok, reward, -jnp.inf)
+    cands, ok = candidates(key, 2, s.previous, s.previous_valid, ad.search)
+    assert int(ok.sum()) == 16 + 4 * (1 + ad.search.n_jitter)
+    reward = jnp.where(ok, apply(cands), -jnp.inf)
     np.testing.assert_allclose(float(info.mean_reward), float(reward.max()), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(g), np.asarray(cands[jnp.argmax(reward)]))
-    # guaranteed candidates: a previously run gain is among them, so the proposal scores at least as well
-    best_grid = jnp.stack(jnp.meshgrid(jnp.linspace(0, 1, 41), jnp.linspace(0, 1, 41)), -1).reshape(-1, 2)
-    r_grid = net.apply({"params": params}, best_grid, jnp.zeros((1681, 0)), jnp.zeros((1681, 0))) @ jnp.array([-1.0,
-                                                                                                           0.5])
-    g_star = best_grid[jnp.argmax(r_grid)]
-    adg = reptile(model, SearchConfig(n_samples=1), n_trials=4, inner_steps=0, guaranteed=True)
-    sg = jax.jit(adg.observe)(adg.init(ctx), g_star, jnp.ones(2), False, None)  # a crashed run still counts
-    _, _, info_g = jax.jit(adg.propose)(sg, ctx, key)
-    assert float(info_g.mean_reward) >= float(r_grid.max()) - 1e-6
+    assert float(info.mean_reward) >= float(r_grid.max()) - 1e-6
 
 
 def test_inner_steps_equal_hand_written_adam(tiny):
@@ -174,7 +169,8 @@ def test_meta_update_is_adam_on_phi_minus_adapted_weights():
     step = jax.jit(make_meta_step(rc, cfg))
     import optax
 
-    new_phi, _, _ = step(phi, optax.adam(rc.meta_lr).init(phi), batch, jax.random.split(jax.random.PRNGKey(5), 2))
+    u, scores = jax.random.uniform(jax.random.PRNGKey(5), (2,)), jax.random.uniform(jax.random.PRNGKey(6), (2, 1, 4))
+    new_phi, _, _ = step(phi, optax.adam(rc.meta_lr).init(phi), batch, u, scores)
     W = [hand_adam(phi, jax.grad(lambda p, i=i: hand_loss(net, p, x[i:i + 1], y[i:i + 1])), rc.inner_lr, 1)
          for i in range(2)]
     meta_grad = jax.tree.map(lambda p, a, b: p - (a + b) / 2, phi, *W)
@@ -216,7 +212,7 @@ def test_training_vmaps_over_seeds_and_learns(branin_reptile):
 def test_adapter_on_branin_beats_random_search(branin_reptile):
     """Nominal Branin (minimum 0.397887): the proposals average far below a uniform draw and the
     best of 10 trials is far below the expected best of 10 uniform draws (both by Monte Carlo);
-    the runs go through the shared evaluation loop (jit of vmap) and propose/observe vmap."""
+    the runs go through the shared evaluation loop (propose and observe under jit of vmap)."""
     from occam_jax.evaluate import evaluate
     from sims.benchmarks import BRANIN_MINIMUM, BRANIN_NOMINAL
 
@@ -232,12 +228,21 @@ def test_adapter_on_branin_beats_random_search(branin_reptile):
         assert np.all(f >= BRANIN_MINIMUM - 1e-4)
         assert f.mean() < 0.25 * random_mean, (seed, f.mean(), random_mean)
         assert f.min(-1).mean() < 0.5 * random_best, (seed, f.min(-1), random_best)
-    # propose/observe batched over robots under jit(vmap)
-    ctx = Context(jnp.zeros((4, 0, 0)), jnp.zeros((4, 0)))
-    states = jax.vmap(ad.init)(ctx)
-    keys = jax.random.split(jax.random.PRNGKey(2), 4)
-    g, states, info = jax.jit(jax.vmap(ad.propose))(states, ctx, keys)
-    states = jax.jit(jax.vmap(ad.observe))(states, g, system.evaluate(system.gains.denormalise(g),
-                                                                       jnp.asarray(BRANIN_NOMINAL))[:, None],
-                                           jnp.ones(4, bool), keys)
-    assert g.shape == (4, 2) and np.all((g >= 0) & (g <= 1)) and np.all(np.asarray(states.count) == 1)
+
+
+def test_history_and_task_contexts_enter_the_buffer_scaled():
+    """With an encoder (robot-like sizes), observe() stores the scaled context of the proposal."""
+    cfg = tiny_config(history_length=3, history_dim=2, task_dim=2, encoder_hidden=(4,), latent_dim=3)
+    sc = identity_scalers().replace(history_min=jnp.array([0.0, -1.0]), history_max=jnp.array([2.0, 1.0]), task_min=jnp.array(-2.0),
+                    task_max=jnp.array(2.0))
+    model = ReptileModel(init_params(cfg, jax.random.PRNGKey(7)), sc, cfg, ReptileConfig())
+    ad = reptile(model, SearchConfig(n_samples=16), n_trials=3, inner_steps=2)
+    hist = jnp.array([[1.0, 0.0], [2.0, 1.0], [0.0, -1.0]])
+    ctx = Context(hist, jnp.array([0.0, 4.0]))
+    s = ad.init(Context(jnp.zeros((3, 2)), jnp.zeros(2)))
+    g, s, _ = jax.jit(ad.propose)(s, ctx, jax.random.PRNGKey(0))
+    s = jax.jit(ad.observe)(s, g, jnp.array([1.0, 3.0]), True, None)
+    np.testing.assert_allclose(np.asarray(s.history[0]), [0.5, 0.5, 1.0, 1.0, 0.0, 0.0])  # (h - min) / (max - min)
+    np.testing.assert_allclose(np.asarray(s.task[0]), [0.5, 1.0])  # (t + 2) / 4, clipped to [0, 1]
+    np.testing.assert_allclose(np.asarray(s.y[0]), [1.0, 0.25])  # metric 1 inverted: 1 / (1 + 3)
+    assert bool(s.valid[0]) and not bool(s.valid[1:].any())

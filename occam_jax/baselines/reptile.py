@@ -34,8 +34,8 @@ from occam_jax.system import Context
 from occam_jax.train import TrainData
 
 __all__ = ["PAPER_SIZES", "ReptileAdapter", "ReptileConfig", "ReptileModel", "ReptileNet", "ReptileState",
-           "adapt_params", "adapted_mse", "inner_masks", "make_meta_step", "make_reptile_train", "masked_mse",
-           "reptile", "reptile_model_config"]
+           "adapt_params", "adapted_mse", "init_params", "inner_masks", "make_meta_step", "make_reptile_train",
+           "masked_mse", "reptile", "reptile_model_config", "subset_masks"]
 
 # supp. Table 3, by system name: network sizes, meta-training epochs and inner-loop steps.
 # (The history buffer length of Table 3 belongs to the system, ``System.history_length``.)
@@ -112,7 +112,8 @@ def init_params(config: ModelConfig, key) -> dict:
     g = jnp.zeros((config.gain_dim,))
     t = jnp.zeros((config.task_dim,))
     h = jnp.zeros((config.history_length * config.history_dim,))
-    return ReptileNet(config).init(key, g, t, h)["params"]
+    # jitted: eager flax init would compile every random draw separately
+    return jax.jit(lambda k: ReptileNet(config).init(k, g, t, h)["params"])(key)
 
 
 @struct.dataclass
@@ -180,35 +181,38 @@ def adapt_params(net: ReptileNet, params, gains, task, history, y, masks, lr: fl
     return params
 
 
+def subset_masks(u, scores, valid):
+    """Training subsets from uniform draws: K = 1 + floor(u * max(n_valid - 2, 1)), i.e.
+    K ~ U{1..max(n_valid-2, 1)} once per task, then per step the K valid points with the smallest
+    ``scores``.  u (), scores (S, B) uniform in [0, 1), valid (B,) -> masks (S, B)."""
+    k_max = jnp.maximum(jnp.sum(valid) - 2, 1)
+    K = jnp.minimum(1 + jnp.floor(u * k_max).astype(jnp.int32), k_max)
+    score = jnp.where(valid, scores, 2.0)
+    rank = jnp.argsort(jnp.argsort(score, axis=-1), axis=-1)
+    return valid & (rank < K)
+
+
 def inner_masks(key, valid, n_steps: int):
-    """Training subsets: K ~ U{1..max(n_valid-2, 1)} once, then K random valid points per step; (S, B)."""
-    B = valid.shape[0]
-    n_valid = jnp.sum(valid)
-    k_k, k_perm = jax.random.split(key)
-    K = jax.random.randint(k_k, (), 1, jnp.maximum(n_valid - 2, 1) + 1)
-
-    def one(k):
-        score = jnp.where(valid, jax.random.uniform(k, (B,)), 2.0)
-        rank = jnp.argsort(jnp.argsort(score))
-        return valid & (rank < K)
-
-    return jax.vmap(one)(jax.random.split(k_perm, n_steps))
+    """:func:`subset_masks` with fresh draws; (S, B)."""
+    k_u, k_s = jax.random.split(key)
+    return subset_masks(jax.random.uniform(k_u), jax.random.uniform(k_s, (n_steps, valid.shape[0])), valid)
 
 
 def make_meta_step(cfg: ReptileConfig, config: ModelConfig) -> Callable:
-    """fn(phi, opt_state, batch (TrainData of n tasks), keys (n, 2)) -> (phi, opt_state, pre-adaptation MSE).
+    """fn(phi, opt_state, batch (TrainData of n tasks), u (n,), scores (n, S, B)) -> (phi, opt_state, MSE).
 
-    W_i = inner Adam on task i; the outer Adam takes ``phi - mean_i W_i`` as its gradient.
+    W_i = inner Adam on task i with the subsets of :func:`subset_masks` (u, scores: uniform draws);
+    the outer Adam takes ``phi - mean_i W_i`` as its gradient.  MSE: before adaptation.
     """
     net = ReptileNet(config)
     meta_opt = optax.adam(cfg.meta_lr)
 
-    def inner(phi, g, t, h, y, v, key):
-        return adapt_params(net, phi, g, t, h, y, inner_masks(key, v, cfg.inner_steps), cfg.inner_lr)
+    def inner(phi, g, t, h, y, v, u, scores):
+        return adapt_params(net, phi, g, t, h, y, subset_masks(u, scores, v), cfg.inner_lr)
 
-    def step(phi, opt_state, batch: TrainData, keys):
-        W = jax.vmap(inner, in_axes=(None, 0, 0, 0, 0, 0, 0))(phi, batch.gains, batch.task, batch.history, batch.y,
-                                                              batch.valid, keys)
+    def step(phi, opt_state, batch: TrainData, u, scores):
+        W = jax.vmap(inner, in_axes=(None,) + (0,) * 7)(phi, batch.gains, batch.task, batch.history, batch.y,
+                                                        batch.valid, u, scores)
         meta_grad = jax.tree.map(lambda p, w: p - jnp.mean(w, 0), phi, W)
         updates, opt_state = meta_opt.update(meta_grad, opt_state, phi)
         loss = jnp.mean(jax.vmap(lambda *a: masked_mse(net, phi, *a))(batch.gains, batch.task, batch.history,
@@ -235,18 +239,23 @@ def make_reptile_train(cfg: ReptileConfig, config: ModelConfig, with_losses: boo
         k_init, k_run = jax.random.split(key)
         phi = init_params(config, k_init)
 
+        B = data.valid.shape[1]
+
         def epoch(carry, k):
             phi, opt_state = carry
-            k_perm, k_steps = jax.random.split(k)
+            # all of an epoch's random draws at once (PRNG inside the nested loops compiles slowly)
+            k_perm, k_u, k_s = jax.random.split(k, 3)
             order = jax.random.permutation(k_perm, n)[: n_steps * tps].reshape(n_steps, tps)
+            u = jax.random.uniform(k_u, (n_steps, tps))
+            scores = jax.random.uniform(k_s, (n_steps, tps, cfg.inner_steps, B))
 
             def meta(c, inputs):
-                idx, ks = inputs
+                idx, u, sc = inputs
                 batch = jax.tree.map(lambda x: x[idx], data)
-                phi, s, loss = step(*c, batch, jax.random.split(ks, tps))
+                phi, s, loss = step(*c, batch, u, sc)
                 return (phi, s), loss
 
-            carry, losses = jax.lax.scan(meta, (phi, opt_state), (order, jax.random.split(k_steps, n_steps)))
+            carry, losses = jax.lax.scan(meta, (phi, opt_state), (order, u, scores))
             return carry, jnp.mean(losses)
 
         (phi, _), losses = jax.lax.scan(epoch, (phi, meta_opt.init(phi)), jax.random.split(k_run, cfg.meta_epochs))

@@ -113,8 +113,8 @@ def test_task_loss_is_the_f_pacoh_objective(trained):
     Spi = np.linalg.inv(Sp)
     kl = 0.5 * (np.trace(Spi @ Sq) + mq @ Spi @ mq - cfg.n_kl + np.linalg.slogdet(Sp)[1] - np.linalg.slogdet(Sq)[1])
     B, n = cfg.task_batch, 24
-    assert not cfg.mll_divide_twice
-    ref = -(lml / m) / B + cfg.prior_factor * (1 / math.sqrt(n) + 1 / (n * m)) * kl / B
+    mll = lml / m / (m if cfg.mll_divide_twice else 1)
+    ref = -mll / B + cfg.prior_factor * (1 / math.sqrt(n) + 1 / (n * m)) * kl / B
     np.testing.assert_allclose(got, ref, rtol=2e-3)
     # the measurement set: half the task's valid inputs (distinct), half inside the gain box
     picked = np.asarray(x_kl[: cfg.n_kl // 2])

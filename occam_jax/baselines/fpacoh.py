@@ -12,8 +12,8 @@ tasks, each with m valid points::
 
     sum_tasks  -MLL_avg / B  +  prior_factor * (1/sqrt(n) + 1/(n m)) * KL / B
 
-``MLL_avg`` is the task's exact log marginal likelihood divided by m (``mll_divide_twice``
-divides it by m once more, as the reference implementation's loss does), and ``KL`` is
+``MLL_avg`` is the task's exact log marginal likelihood divided by m, divided by m once more with
+``mll_divide_twice`` (the default, as the reference implementation the paper used), and ``KL`` is
 ``KL(prior at X || hyper-prior at X)`` on a measurement set X of ``n_kl`` points: up to half of
 them drawn (without replacement) from the task's inputs, the rest uniform over the gain box.  The
 hyper-prior is a zero-mean GP with squared-exponential kernel, lengthscale 0.2 and output scale
@@ -71,9 +71,9 @@ class FPACOHConfig:
     prior_jitter: float = 1e-3
     kl_jitter: float = 1e-4  # added to the learned prior's covariance at the measurement set (float32)
     noise_floor: float = 1e-3
-    # True: the MLL term of f-pacoh-torch's loss, whose per-point log-likelihood is divided by m once
-    # more (-MLL / (B m^2)); False: the F-PACOH objective's per-point average (-MLL / (B m))
-    mll_divide_twice: bool = False
+    # True (the reference implementation the paper's authors ran): the per-point log-likelihood is
+    # divided by m once more, -MLL / (B m^2); False: the F-PACOH objective's -MLL / (B m)
+    mll_divide_twice: bool = True
 
     def __post_init__(self):
         if len(self.cost_weights) != len(self.invert_metrics) or not self.cost_weights:

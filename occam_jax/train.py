@@ -6,16 +6,17 @@ task's points in random order, then score the final weights on *all* the task's 
 ("filter-then-predict"); the gradient flows into the network, the prior and the noise factors.
 A second phase-2 loss, ``"nll"``, is the ALPaCA-style predictive negative log-likelihood.
 
-:func:`make_train` builds ``train(key, raw) -> TrainResult``: scaler fitting (training tasks
-only), phase 1, the switch (priors reset, fresh Adam), phase 2 and the validation losses of every
-checkpoint chunk, all ``lax.scan`` loops in one jitted function that vmaps over seeds::
+:func:`make_train` builds ``train(key, raw) -> TrainResult``, a pure function: scaler fitting
+(training tasks only), phase 1, the switch (priors reset, fresh Adam), phase 2 and the validation
+losses of every checkpoint chunk, all inside jitted code (``fori_loop``/``scan``), no Python
+loop.  It vmaps over seeds::
 
     trainer = make_train(train_cfg, model_cfg, system)
     results = jax.vmap(trainer.train, in_axes=(0, None))(keys, raw)   # S seeds, one compile
 
-:func:`fit_seeds` runs the same chunks from Python, one vmapped call per chunk of
-``checkpoint_every`` epochs, writing the whole train state (models, both Adam states, keys,
-logs) to orbax checkpoints, so an interrupted run resumes bit-identically.
+:func:`fit_seeds` runs the same compiled program from Python one chunk of ``checkpoint_every``
+epochs at a time, writing the whole vmapped train state (models, both Adam states, keys, logs)
+to orbax checkpoints, so an interrupted run resumes bit-identically.
 """
 from __future__ import annotations
 
@@ -413,7 +414,7 @@ def make_train(cfg: TrainConfig, model_cfg: ModelConfig, system: System) -> Trai
                           log=log)
 
     def run_chunk(state: TrainState, data: Prepared, index, *, phase: int) -> TrainState:
-        """The epochs of chunk ``index`` (an int or a traced int32 (); unbatched), then its validation losses."""
+        """The epochs of chunk ``index`` (an int or a traced int32 (); unbatched) in ``phase``."""
         opt_name = f"opt{phase}"
 
         def epoch(e, s: TrainState) -> TrainState:

@@ -1,6 +1,9 @@
 import os
 import sys
 
+# one BLAS thread: small LAPACK calls (GP solves, Cholesky gradients) run 100x slower with thread contention
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)

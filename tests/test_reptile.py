@@ -27,9 +27,12 @@ def identity_scalers(G=2, M=2):
                    task_max=jnp.ones(()))
 
 
-def hand_loss(net, params, x, y):
-    """Mean over points of the mean over metrics of the squared error."""
-    pred = net.apply({"params": params}, x, jnp.zeros((x.shape[0], 0)), jnp.zeros((x.shape[0], 0)))
+def hand_loss(net, params, x, y, task=None, hist=None):
+    """Mean over points of the mean over metrics of the squared error (one context for all points)."""
+    n = x.shape[0]
+    task = jnp.zeros((n, 0)) if task is None else jnp.broadcast_to(task, (n,) + task.shape)
+    hist = jnp.zeros((n, 0)) if hist is None else jnp.broadcast_to(hist, (n,) + hist.shape)
+    pred = net.apply({"params": params}, x, task, hist)
     return jnp.mean(jnp.mean((pred - y) ** 2, axis=-1))
 
 
@@ -40,15 +43,18 @@ def hand_adam(params, grads_fn, lr, n_steps):
 
 
 def _hand_adam(params, grads_fn, lr, n_steps):
-    m = jax.tree.map(jnp.zeros_like, params)
-    v = jax.tree.map(jnp.zeros_like, params)
-    for t in range(1, n_steps + 1):
+    def step(t, state):
+        params, m, v = state
         g = grads_fn(params)
         m = jax.tree.map(lambda a, b: B1 * a + (1 - B1) * b, m, g)
         v = jax.tree.map(lambda a, b: B2 * a + (1 - B2) * b * b, v, g)
+        t = (t + 1).astype(jnp.float32)
         params = jax.tree.map(lambda p, a, b: p - lr * (a / (1 - B1**t)) / (jnp.sqrt(b / (1 - B2**t)) + EPS),
                               params, m, v)
-    return params
+        return params, m, v
+
+    zeros = jax.tree.map(jnp.zeros_like, params)
+    return jax.lax.fori_loop(0, n_steps, step, (params, zeros, zeros))[0]
 
 
 def close(a, b, atol=1e-6):
@@ -122,13 +128,19 @@ def test_masked_points_never_matter(tiny):
     close(direct, hand_adam(params, jax.grad(lambda p: hand_loss(net, p, xv, yv)), 1e-2, 4), atol=1e-5)
 
 
-def test_adapter_buffer_skips_invalid_observations(tiny):
-    """Crashed, NaN and out-of-box observations interleaved = the same adapted net as the valid ones alone."""
-    cfg, net, params, x, y = tiny
-    model = ReptileModel(params, identity_scalers(), cfg, ReptileConfig())
+def test_adapter_buffer_skips_invalid_observations():
+    """Crashed, NaN and out-of-box observations interleaved = the same adapted net as the valid ones
+    alone; the buffer holds OCCAM's scaled targets and the proposal's scaled context (robot sizes)."""
+    cfg = tiny_config(history_length=3, history_dim=2, task_dim=2, encoder_hidden=(4,), latent_dim=3)
+    net = ReptileNet(cfg)
+    params = init_params(cfg, jax.random.PRNGKey(7))
+    sc = identity_scalers().replace(history_min=jnp.array([0.0, -1.0]), history_max=jnp.array([2.0, 1.0]),
+                                    task_min=jnp.array(-2.0), task_max=jnp.array(2.0))
+    model = ReptileModel(params, sc, cfg, ReptileConfig())
     ad = reptile(model, SearchConfig(n_samples=8), n_trials=10, inner_steps=5)
-    ctx = Context(jnp.zeros((0, 0)), jnp.zeros((0,)))
-    raw = jnp.abs(y) + 0.1
+    ctx = Context(jnp.array([[1.0, 0.0], [2.0, 1.0], [0.0, -1.0]]), jnp.array([0.0, 4.0]))
+    k1, k2 = jax.random.split(jax.random.PRNGKey(8))
+    x, raw = jax.random.uniform(k1, (4, 2)), jnp.abs(jax.random.normal(k2, (4, 2))) + 0.1
     observe, adapted = jax.jit(ad.observe), jax.jit(ad.adapted_params)
     a = b = ad.init(ctx)
     bad = [(x[0], raw[0], False), (x[1], raw[1].at[0].set(jnp.nan), True), (jnp.array([1.5, 0.2]), raw[2], True)]
@@ -137,10 +149,16 @@ def test_adapter_buffer_skips_invalid_observations(tiny):
         b = observe(b, *bad[i % 3], None)
         b = observe(b, x[i], raw[i], True, None)
     assert int(b.count) == 4 and int(b.trial) == 8
+    assert np.all(np.asarray(b.valid) == (np.arange(10) < 4))
     close(adapted(a), adapted(b), atol=0.0)
-    # and equals Adam on the four points with OCCAM's target scaling (identity scalers: invert metric 1)
-    yt = jnp.stack([raw[:4, 0], 1.0 / (1.0 + raw[:4, 1])], -1)
-    close(adapted(a), hand_adam(params, jax.grad(lambda p: hand_loss(net, p, x[:4], yt)), 1e-3, 5),
+    hist = jnp.array([0.5, 0.5, 1.0, 1.0, 0.0, 0.0])  # (h - min) / (max - min), flattened time-major
+    task = jnp.array([0.5, 1.0])  # (t + 2) / 4, clipped to [0, 1]
+    yt = jnp.stack([raw[:, 0], 1.0 / (1.0 + raw[:, 1])], -1)  # identity scalers; metric 1 inverted
+    close(b.history[:4], jnp.broadcast_to(hist, (4, 6)))
+    close(b.task[:4], jnp.broadcast_to(task, (4, 2)))
+    close(b.y[:4], yt)
+    # and the adapted net equals Adam on the four points, written out by hand
+    close(adapted(a), hand_adam(params, jax.grad(lambda p: hand_loss(net, p, x, yt, task, hist)), 1e-3, 5),
           atol=1e-5)
 
 
@@ -193,12 +211,13 @@ def branin_reptile():
 
     system = get_system("branin")
     data = dataset.make_task_generator(system, 32)(jax.random.split(jax.random.PRNGKey(0), 100))
-    scalers = fit_scalers(system, system.invert(data["metrics"]), data["history"], data["task"])
+    scalers = jax.jit(lambda d: fit_scalers(system, system.invert(d["metrics"]), d["history"], d["task"]))(data)
+    train_data = jax.jit(lambda d, s: prepare(system, d, s))(data, scalers)
     # 4 tasks per meta-step and 70 epochs: a fast test whose every training seed finds good points
     rc = ReptileConfig.for_system("branin", meta_epochs=70, tasks_per_step=4, meta_lr=3e-3)
     train = make_reptile_train(rc, reptile_model_config(system), with_losses=True)
-    models, losses = jax.vmap(train, in_axes=(0, None, None))(jax.random.split(jax.random.PRNGKey(1), 2),
-                                                              prepare(system, data, scalers), scalers)
+    models, losses = jax.vmap(train, in_axes=(0, None, None))(jax.random.split(jax.random.PRNGKey(1), 2), train_data,
+                                                              scalers)
     return system, models, losses
 
 
@@ -229,20 +248,3 @@ def test_adapter_on_branin_beats_random_search(branin_reptile):
         assert f.mean() < 0.25 * random_mean, (seed, f.mean(), random_mean)
         assert f.min(-1).mean() < 0.5 * random_best, (seed, f.min(-1), random_best)
 
-
-def test_history_and_task_contexts_enter_the_buffer_scaled():
-    """With an encoder (robot-like sizes), observe() stores the scaled context of the proposal."""
-    cfg = tiny_config(history_length=3, history_dim=2, task_dim=2, encoder_hidden=(4,), latent_dim=3)
-    sc = identity_scalers().replace(history_min=jnp.array([0.0, -1.0]), history_max=jnp.array([2.0, 1.0]), task_min=jnp.array(-2.0),
-                    task_max=jnp.array(2.0))
-    model = ReptileModel(init_params(cfg, jax.random.PRNGKey(7)), sc, cfg, ReptileConfig())
-    ad = reptile(model, SearchConfig(n_samples=16), n_trials=3, inner_steps=2)
-    hist = jnp.array([[1.0, 0.0], [2.0, 1.0], [0.0, -1.0]])
-    ctx = Context(hist, jnp.array([0.0, 4.0]))
-    s = ad.init(Context(jnp.zeros((3, 2)), jnp.zeros(2)))
-    g, s, _ = jax.jit(ad.propose)(s, ctx, jax.random.PRNGKey(0))
-    s = jax.jit(ad.observe)(s, g, jnp.array([1.0, 3.0]), True, None)
-    np.testing.assert_allclose(np.asarray(s.history[0]), [0.5, 0.5, 1.0, 1.0, 0.0, 0.0])  # (h - min) / (max - min)
-    np.testing.assert_allclose(np.asarray(s.task[0]), [0.5, 1.0])  # (t + 2) / 4, clipped to [0, 1]
-    np.testing.assert_allclose(np.asarray(s.y[0]), [1.0, 0.25])  # metric 1 inverted: 1 / (1 + 3)
-    assert bool(s.valid[0]) and not bool(s.valid[1:].any())

@@ -188,7 +188,7 @@ def subset_masks(u, scores, valid):
     k_max = jnp.maximum(jnp.sum(valid) - 2, 1)
     K = jnp.minimum(1 + jnp.floor(u * k_max).astype(jnp.int32), k_max)
     score = jnp.where(valid, scores, 2.0)
-    rank = jnp.argsort(jnp.argsort(score, axis=-1), axis=-1)
+    rank = jnp.sum(score[..., None, :] < score[..., :, None], -1)  # (S, B); compiles faster than two sorts
     return valid & (rank < K)
 
 

@@ -6,7 +6,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import struct
 from scipy import stats
 
 from occam_jax.baselines import fpacoh
@@ -16,7 +15,7 @@ from occam_jax.model import Scalers
 from occam_jax.search import SearchConfig
 from occam_jax.train import TrainData
 from sims import get_system
-from toys import SCALERS, SYSTEM
+from toys import SCALERS, SYSTEM, Recorder
 
 SEARCH = SearchConfig(n_samples=128, n_previous=4, beta0=1.0, beta_step=0.0)
 SMALL = dict(mean_hidden=(16,), kernel_hidden=(16,), n_steps=60, task_batch=3, lr=1e-2)
@@ -172,23 +171,6 @@ def test_invalid_observations_never_enter(trained):
         assert int(new.trial) == int(state.trial) + 1
         for name in ("x", "t", "mask", "n_obs"):
             np.testing.assert_array_equal(getattr(new, name), getattr(state, name))
-
-
-@struct.dataclass
-class Recorder:
-    """Test wrapper: reports the wrapped adapter's data mask through ``AdaptInfo.weights``."""
-
-    inner: object
-
-    def init(self, context, key):
-        return self.inner.init(context, key)
-
-    def propose(self, state, context, key):
-        g, state, info = self.inner.propose(state, context, key)
-        return g, state, info._replace(weights=state.mask.astype(jnp.float32))
-
-    def observe(self, *args):
-        return self.inner.observe(*args)
 
 
 def test_runs_under_jit_vmap_and_the_evaluation_loop_on_branin(trained):

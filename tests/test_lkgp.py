@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import struct
 
 from occam_jax.baselines import gp
 from occam_jax.baselines.lkgp import lk_gp
@@ -12,7 +11,7 @@ from occam_jax.evaluate import evaluate
 from occam_jax.model import ModelConfig, Scalers, init_model
 from occam_jax.search import SearchConfig, candidates
 from sims import get_system
-from toys import SCALERS, SYSTEM
+from toys import SCALERS, SYSTEM, Recorder
 
 SEARCH = SearchConfig(n_samples=64, n_previous=4, n_jitter=2, beta0=1.0, beta_step=0.0)
 # the adapter is a traced argument: one compile per adapter kind, shared by the tests below
@@ -122,23 +121,6 @@ def test_exploration_trials_maximise_the_network_mean_then_the_gp(branin):
     ucb = np.asarray(mean + 1.0 * jnp.sqrt(var))
     np.testing.assert_allclose(g, pts[np.argmax(ucb)])
     assert float(info.std_reward) > 0.0
-
-
-@struct.dataclass
-class Recorder:
-    """Test wrapper: reports the wrapped adapter's data mask through ``AdaptInfo.weights``."""
-
-    inner: object
-
-    def init(self, context, key):
-        return self.inner.init(context, key)
-
-    def propose(self, state, context, key):
-        g, state, info = self.inner.propose(state, context, key)
-        return g, state, info._replace(weights=state.mask.astype(jnp.float32))
-
-    def observe(self, *args):
-        return self.inner.observe(*args)
 
 
 def test_a_crash_ends_learning_in_the_evaluation_loop():

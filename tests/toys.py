@@ -2,6 +2,7 @@
 import dataclasses
 
 import jax.numpy as jnp
+from flax import struct
 
 from occam_jax.model import Scalers
 from occam_jax.system import Box, Context, ParamSpace, Segment, System
@@ -28,3 +29,20 @@ SYSTEM = CountingSystem(
     invert_metrics=(True, False), cost_weights=(1.0, 0.0), history_length=2, history_names=("count",))
 SCALERS = Scalers(jnp.zeros(1), jnp.ones(1), jnp.zeros(2), jnp.ones(2), jnp.zeros(1), jnp.full(1, 10.0),
                   jnp.zeros(()), jnp.ones(()))
+
+
+@struct.dataclass
+class Recorder:
+    """Test wrapper: reports the wrapped adapter's data mask through ``AdaptInfo.weights``."""
+
+    inner: object
+
+    def init(self, context, key):
+        return self.inner.init(context, key)
+
+    def propose(self, state, context, key):
+        g, state, info = self.inner.propose(state, context, key)
+        return g, state, info._replace(weights=state.mask.astype(jnp.float32))
+
+    def observe(self, *args):
+        return self.inner.observe(*args)

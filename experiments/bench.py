@@ -28,9 +28,9 @@ import numpy as np
 import occam_jax
 from experiments.configs import get_config
 from occam_jax import dataset
-from occam_jax.model import ModelConfig, fit_scalers, init_model, reset_priors
+from occam_jax.model import ModelConfig, init_model, reset_priors
 from occam_jax.search import SearchConfig
-from occam_jax.train import make_run_epochs, prepare, trainable
+from occam_jax.train import make_run_epochs, prepare, trainable, training_scalers
 from sims import get_system
 
 # batch sizes per backend; "robots" = robots adapted at once, "sim_robots" = simulator batch,
@@ -120,7 +120,7 @@ def _model(name: str, n_tasks: int = 1500, points: int = 64):
     system = get_system(name)
     data = dataset.make_task_generator(system, points)(dataset.task_keys(0, 0, n_tasks))
     data = jax.tree.map(np.asarray, data)
-    scalers = fit_scalers(system, system.invert(jnp.asarray(data["metrics"])), data["history"], data["task"])
+    scalers = training_scalers(system, data, cfg.train.val_fraction)
     model = init_model(ModelConfig.for_system(system, **cfg.model_sizes()), scalers, jax.random.PRNGKey(0))
     return cfg, system, data, model
 

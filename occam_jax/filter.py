@@ -3,6 +3,11 @@
 Measurement model  y = Phi^T w + v,  v ~ N(0, R);  process model  w' = w + q,  q ~ N(0, Q).
 ``B`` = number of bases, ``M`` = number of metrics.  All solves use Cholesky factors; the
 covariance update is the Joseph form, symmetrised, so it stays positive definite in float32.
+
+The matrices are tiny (B <= 15, M <= 5) and training vmaps the filter over tasks and seeds.
+Products are therefore written as broadcast multiply-and-sum and the M x M Cholesky solve is
+unrolled, so that XLA fuses a whole update into a few loops over the batch instead of calling
+a matrix kernel per task (on CPU that kernel call dominates and grows with the batch).
 """
 from __future__ import annotations
 
@@ -11,6 +16,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+
+# largest M x M system solved by the unrolled Cholesky; larger ones use LAPACK
+UNROLL_MAX = 8
 
 
 class Belief(NamedTuple):
@@ -24,11 +32,43 @@ def symmetrise(a):
     return 0.5 * (a + jnp.swapaxes(a, -1, -2))
 
 
+def matmul(a, b):
+    """a (..., n, k) @ b (..., k, m) as a broadcast product and a sum (fuses under vmap)."""
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+def _cholesky_unrolled(a):
+    """Lower Cholesky factor of a small SPD matrix a (n, n), n static, as scalar loops."""
+    n = a.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = a[..., j, j] - sum(L[j][k] ** 2 for k in range(j))
+        L[j][j] = jnp.sqrt(jnp.maximum(d, jnp.finfo(a.dtype).tiny))
+        for i in range(j + 1, n):
+            L[i][j] = (a[..., i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    zero = jnp.zeros_like(a[..., 0, 0])
+    return jnp.stack([jnp.stack([L[i][j] if j <= i else zero for j in range(n)], -1) for i in range(n)], -2)
+
+
+def _cho_solve_unrolled(L, b):
+    """Solve (L L^T) x = b for L (n, n) lower, b (n, k): forward then backward substitution."""
+    n = L.shape[-1]
+    z = []
+    for i in range(n):
+        z.append((b[..., i, :] - sum(L[..., i, k, None] * z[k] for k in range(i))) / L[..., i, i, None])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (z[i] - sum(L[..., k, i, None] * x[k] for k in range(i + 1, n))) / L[..., i, i, None]
+    return jnp.stack(x, -2)
+
+
 def psd_solve(a, b, jitter: float = 1e-6):
     """Solve a x = b for symmetric positive definite a (n, n) and b (n, k) via Cholesky."""
     n = a.shape[-1]
-    chol = jnp.linalg.cholesky(symmetrise(a) + jitter * jnp.eye(n, dtype=a.dtype))
-    return jsl.cho_solve((chol, True), b)
+    a = symmetrise(a) + jitter * jnp.eye(n, dtype=a.dtype)
+    if n <= UNROLL_MAX:
+        return _cho_solve_unrolled(_cholesky_unrolled(a), b)
+    return jsl.cho_solve((jnp.linalg.cholesky(a), True), b)
 
 
 def predict(belief: Belief, phi):
@@ -36,21 +76,22 @@ def predict(belief: Belief, phi):
 
     phi: (B, M).  Returns mean (M,) = Phi^T w and cov (M, M) = Phi^T Sigma Phi.
     """
-    mean = phi.T @ belief.mean
-    cov = symmetrise(phi.T @ belief.cov @ phi)
+    mean = jnp.sum(phi * belief.mean[:, None], 0)
+    cov = symmetrise(matmul(phi.T, matmul(belief.cov, phi)))
     return mean, cov
 
 
 def update(belief: Belief, phi, y, Q, R) -> Belief:
     """One random-walk Kalman step with measurement y (M,), features phi (B, M)."""
     cov_prior = belief.cov + Q
-    innovation = y - phi.T @ belief.mean
-    S = symmetrise(phi.T @ cov_prior @ phi + R)  # (M, M)
+    innovation = y - jnp.sum(phi * belief.mean[:, None], 0)
+    cov_phi = matmul(cov_prior, phi)  # (B, M)
+    S = symmetrise(matmul(phi.T, cov_phi) + R)  # (M, M)
     # K = Sigma^- Phi S^-1  computed as (S^-1 Phi^T Sigma^-)^T
-    gain = psd_solve(S, phi.T @ cov_prior).T  # (B, M)
-    mean = belief.mean + gain @ innovation
-    I_KH = jnp.eye(phi.shape[0], dtype=phi.dtype) - gain @ phi.T
-    cov = I_KH @ cov_prior @ I_KH.T + gain @ R @ gain.T
+    gain = psd_solve(S, cov_phi.T).T  # (B, M)
+    mean = belief.mean + jnp.sum(gain * innovation, -1)
+    I_KH = jnp.eye(phi.shape[0], dtype=phi.dtype) - matmul(gain, phi.T)
+    cov = matmul(matmul(I_KH, cov_prior), I_KH.T) + matmul(matmul(gain, R), gain.T)
     return Belief(mean, symmetrise(cov))
 
 
@@ -59,9 +100,9 @@ def innovation_distance(belief: Belief, phi, y, Q, R):
 
     Under the model it is chi-squared with M degrees of freedom: a gate on it rejects outliers.
     """
-    innovation = y - phi.T @ belief.mean
-    S = symmetrise(phi.T @ (belief.cov + Q) @ phi + R)
-    return innovation @ psd_solve(S, innovation[:, None])[:, 0]
+    innovation = y - jnp.sum(phi * belief.mean[:, None], 0)
+    S = symmetrise(matmul(phi.T, matmul(belief.cov + Q, phi)) + R)
+    return jnp.sum(innovation * psd_solve(S, innovation[:, None])[:, 0])
 
 
 def masked_update(belief: Belief, phi, y, Q, R, valid) -> Belief:

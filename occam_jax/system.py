@@ -94,6 +94,24 @@ class Box:
         return lo + u * (hi - lo)
 
 
+def named(record_type, theta):
+    """theta (..., P) -> ``record_type`` (a NamedTuple with P fields) of (...) arrays.
+
+    Each system declares its physical parameters as a small NamedTuple, so code reads
+    ``named(QuadrotorParams, theta).mass`` instead of ``theta[0]``.
+    """
+    theta = jnp.asarray(theta)
+    fields = record_type._fields
+    if theta.shape[-1:] != (len(fields),):
+        raise ValueError(f"{record_type.__name__} has {len(fields)} parameters {fields}, got shape {theta.shape}")
+    return record_type(*(theta[..., i] for i in range(len(fields))))
+
+
+def stacked(record) -> jax.Array:
+    """Inverse of :func:`named`: a parameter NamedTuple of (...) arrays -> (..., P)."""
+    return jnp.stack([jnp.asarray(v) for v in record], -1)
+
+
 @dataclasses.dataclass(frozen=True)
 class ParamSpace:
     """Physical-parameter space: the training box and the full (test) box around it.

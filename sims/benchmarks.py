@@ -7,14 +7,24 @@ J = -f (lower is better).  There is no history and no task, so the context is em
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
-from occam_jax.system import Box, ParamSpace, Segment, System
+from occam_jax.system import Box, ParamSpace, Segment, System, named
 
 # ---------------------------------------------------------------------------------------
 # Branin: f(x) = a (x2 - b x1^2 + c x1 - r)^2 + s (1 - t) cos(x1) + s,  theta = [a,b,c,r,s,t]
+class BraninParams(NamedTuple):
+    a: float
+    b: float
+    c: float
+    r: float
+    s: float
+    t: float
+
+
 BRANIN_NOMINAL = (1.0, 5.1 / (4 * np.pi**2), 5.0 / np.pi, 6.0, 10.0, 1.0 / (8 * np.pi))
 BRANIN_MINIMISERS = ((-np.pi, 12.275), (np.pi, 2.275), (9.42478, 2.475))
 BRANIN_MINIMUM = 0.397887
@@ -22,13 +32,20 @@ BRANIN_MINIMUM = 0.397887
 
 def branin(x, theta):
     """Branin function. x: (..., 2), theta: (..., 6) = [a, b, c, r, s, t] -> (...)."""
-    a, b, c, r, s, t = (theta[..., i] for i in range(6))
+    p = named(BraninParams, theta)
     x1, x2 = x[..., 0], x[..., 1]
-    return a * (x2 - b * x1**2 + c * x1 - r) ** 2 + s * (1 - t) * jnp.cos(x1) + s
+    return p.a * (x2 - p.b * x1**2 + p.c * x1 - p.r) ** 2 + p.s * (1 - p.t) * jnp.cos(x1) + p.s
 
 
 # ---------------------------------------------------------------------------------------
 # Hartmann-6: four Gaussian bumps with weights alpha = theta.
+class HartmannParams(NamedTuple):
+    alpha1: float
+    alpha2: float
+    alpha3: float
+    alpha4: float
+
+
 HARTMANN_A = np.array(
     [[10, 3, 17, 3.5, 1.7, 8], [0.05, 10, 17, 0.1, 8, 14], [3, 3.5, 1.7, 10, 17, 8], [17, 8, 0.05, 10, 0.1, 14]],
     np.float32,
@@ -96,7 +113,7 @@ def make_branin() -> BenchmarkSystem:
         name="branin",
         function="branin",
         params=ParamSpace(
-            names=("a", "b", "c", "r", "s", "t"),
+            names=BraninParams._fields,
             train=Box((0.8, 0.11, 1.2, 5.5, 9.0, 0.035), (1.2, 0.13, 1.8, 6.5, 11.0, 0.045)),
             full=Box((0.5, 0.1, 1.0, 5.0, 8.0, 0.03), (1.5, 0.15, 2.0, 7.0, 12.0, 0.05)),
         ),
@@ -118,7 +135,7 @@ def make_hartmann(form: str = "positive") -> BenchmarkSystem:
         function="hartmann",
         hartmann_form=form,
         params=ParamSpace(
-            names=("alpha1", "alpha2", "alpha3", "alpha4"),
+            names=HartmannParams._fields,
             train=Box((1.0, 1.0, 2.4, 3.0), (1.5, 1.2, 3.0, 3.4)),
             full=Box((0.5, 0.6, 2.0, 2.8), (1.5, 1.4, 3.0, 3.6)),
         ),

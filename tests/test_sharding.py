@@ -13,11 +13,12 @@ SCRIPT = textwrap.dedent("""
     from occam_jax import dataset
     from occam_jax.adapters import occam
     from occam_jax.evaluate import evaluate
-    from occam_jax.model import ModelConfig, fit_scalers, init_model
+    from occam_jax.model import ModelConfig, init_model
+    from occam_jax.train import training_scalers
     from occam_jax.search import SearchConfig
     s = get_system("hartmann")
     data = dataset.load(dataset.generate(s, {out!r} + "/ds", 10, 8, seed=1, chunk_tasks=10, progress=False), s)
-    sc = fit_scalers(s, jnp.asarray(data["metrics"]), data["history"], data["task"])
+    sc = training_scalers(s, data, 0.2)
     m = init_model(ModelConfig.for_system(s, hidden=(8,), n_bases=3), sc, jax.random.PRNGKey(0))
     ad = occam(m, SearchConfig(n_samples=64, n_previous=4, beta0=0.5))
     params = s.params.sample_ood(jax.random.PRNGKey(2), (3,))

@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
+from occam_jax.system import named
+
 from . import params as quad_params
 from ..geometry import quat_to_rot
 from .rigid_body import Body
@@ -78,9 +80,10 @@ def robot_model(theta, dt: float = 0.01):
     """The cached model with this robot's mass and principal inertia; vmap over ``theta`` (5,)
     batches exactly the ``body_mass`` and ``body_inertia`` fields."""
     m = mjx_model(dt)
+    p = named(quad_params.QuadrotorParams, theta)
     return m.replace(
-        body_mass=m.body_mass.at[_BODY].set(theta[0]),
-        body_inertia=m.body_inertia.at[_BODY].set(theta[1:4]),
+        body_mass=m.body_mass.at[_BODY].set(p.mass),
+        body_inertia=m.body_inertia.at[_BODY].set(p.inertia),
     )
 
 

@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from occam_jax.system import Box, ParamSpace
+from occam_jax.system import Box, ParamSpace, named
 
 GRAVITY = 9.81
 ARM = 0.043  # m, centre to rotor hub
@@ -29,7 +30,22 @@ C_DRAG = (5e-3, 5e-3, 1e-2)  # parasitic drag, N/(m/s)^2, body axes
 K_D = 1.025e-6  # rotor (H-force) drag, N/(rad/s * m/s), in-plane
 K_Z = 7.553e-7  # induced inflow, N/(rad/s * m/s), along the rotor axis
 
-PARAM_NAMES = ("mass", "Ixx", "Iyy", "Izz", "k_eta")
+class QuadrotorParams(NamedTuple):
+    """The randomised physical parameters theta (5,)."""
+
+    mass: jax.Array  # kg
+    Ixx: jax.Array  # kg m^2, principal inertia
+    Iyy: jax.Array
+    Izz: jax.Array
+    k_eta: jax.Array  # N/(rad/s)^2, rotor thrust coefficient
+
+    @property
+    def inertia(self) -> jax.Array:
+        """(..., 3) principal inertia."""
+        return jnp.stack([self.Ixx, self.Iyy, self.Izz], -1)
+
+
+PARAM_NAMES = QuadrotorParams._fields
 NOMINAL = (0.03, 1.43e-5, 1.43e-5, 2.89e-5, 2.3e-8)
 # A Hummingbird-class vehicle: far outside even the full box, 5x the Crazyflie's mass (the last
 # out-of-distribution test vehicle).
@@ -49,8 +65,8 @@ def can_hover(params, speed_max: float = ROTOR_SPEED_MAX):
     Note the nominal Crazyflie itself fails it (it hovers at 1789 rad/s > 1250); the rule
     is a sampling filter, not a physical hover limit.
     """
-    params = jnp.asarray(params)
-    return params[..., 4] * (speed_max / 2.0) ** 2 > params[..., 0] * GRAVITY / 4.0
+    p = named(QuadrotorParams, params)
+    return p.k_eta * (speed_max / 2.0) ** 2 > p.mass * GRAVITY / 4.0
 
 
 def resample_flyable(key, sample_fn, shape=(), rounds: int = 64):

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from occam_jax.system import Box, Context, ParamSpace, Segment, System
+from occam_jax.system import Box, Context, ParamSpace, Segment, System, named
 
 from ..geometry import euler_rpy, quat_to_rot
 from . import controller as ctrl
@@ -159,7 +159,8 @@ class QuadrotorSystem(System):
     def _physics(self, params):
         """Return ``advance(body, w, w_cmd) -> (body, w)`` over one control period."""
         h = self.dt
-        mass, inertia, k_eta = params[0], params[1:4], params[4]
+        p = named(quad_params.QuadrotorParams, params)
+        mass, inertia, k_eta = p.mass, p.inertia, p.k_eta
         if self.backend == "mjx":
             from . import model as mjx_model
 

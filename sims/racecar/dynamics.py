@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from occam_jax.system import named
+
 DT = 1.0 / 75.0
 WHEEL_INERTIA = 1.6  # fixed (4000 * 0.02^2), not scaled with size
 TYRE_STIFFNESS = 205000.0  # times size^2
@@ -68,6 +70,14 @@ def _mass_properties():
 MASS0, COM0, INERTIA0 = _mass_properties()  # 18254.8, (0, -4.02), 1.198e8; times size^2, size, size^4
 
 
+class RaceCarParams(NamedTuple):
+    """The randomised physical parameters theta (3,): hull scale, engine power (W), tyre friction limit (N)."""
+
+    size: jax.Array
+    engine_power: jax.Array
+    friction_limit: jax.Array
+
+
 class CarParams(NamedTuple):
     """Derived physical constants of one car: scalars, plus the wheel centres relative to the
     centre of mass in the body frame, wx, wy (4,), and com_x, com_y (hull origin -> COM)."""
@@ -85,9 +95,9 @@ class CarParams(NamedTuple):
 
 
 def car_params(theta) -> CarParams:
-    """theta (3,) = [size, engine_power, friction_limit] -> CarParams."""
-    theta = jnp.asarray(theta, jnp.float32)
-    s, power, mu = theta[0], theta[1], theta[2]
+    """theta (3,) = RaceCarParams as an array -> CarParams."""
+    p = named(RaceCarParams, jnp.asarray(theta, jnp.float32))
+    s, power, mu = p.size, p.engine_power, p.friction_limit
     cx, cy = float(COM0[0]) * s, float(COM0[1]) * s
     return CarParams(
         mass=MASS0 * s**2,

@@ -19,7 +19,7 @@ from sims.racecar import controller as ctl
 from sims.racecar import dynamics as dyn
 from sims.racecar import track as trk
 
-PARAM_NAMES = ("size", "engine_power", "friction_limit")
+PARAM_NAMES = dyn.RaceCarParams._fields
 TRAIN_BOX = Box((0.01, 2.5e4, 250.0), (0.03, 4.5e4, 450.0))
 FULL_BOX = Box((0.005, 2.0e4, 200.0), (0.04, 5.0e4, 500.0))
 NOMINAL_PARAMS = (0.02, 4.0e4, 400.0)

@@ -15,13 +15,12 @@ Structure (all in the trunk frame, legs FR, FL, RR, RL):
    Each leg's hip moves with u_i = v_cmd + wz_cmd x r_i.  Swing feet move along a smooth-step
    from the lift-off point to the Raibert foothold u_i T_stance / 2 + k (v - v_cmd) (k = 0.08 s
    forward, the capture-point sqrt(h / g) = 0.175 s lateral), lifted by swing_height sin(pi s).
-3. Body feedback through the stance feet: a desired wrench (height PD with the weight of the
-   *nominal* robot as feed-forward, scaled by 1 / (fraction of the cycle with a foot down) for
-   gaits with flight phases; roll/pitch PD; horizontal velocity PI; yaw-rate PI) is distributed
-   over all three force components of the stance feet by weighted least squares (6-D allocation,
-   so horizontal forces help with the moments a diagonal pair cannot make with vertical forces),
-   kept in a friction cone, and turned into joint torques tau = -J^T f, which enter the targets
-   as q_des = q + qd dt / 2 + tau / Kp (the PD then produces them).
+3. Stance feet: ground-reaction forces, turned into joint torques tau = -J^T f that enter the
+   targets as q_des = q + qd dt / 2 + tau / Kp (the PD then produces them).  The forces come from
+   the stance controller chosen by ``stance_ctrl``: "mpc" (default), the convex model-predictive
+   controller of :mod:`mpc` (planned once per control step by :func:`mpc_plan`), or "wls", the
+   one-step balance controller :func:`wls_forces` (a desired wrench distributed over the stance
+   feet by weighted least squares).
 4. Analytic leg inverse kinematics (hip abduction, thigh, knee-back calf) to the swing targets.
 
 The controller knows only the nominal robot (no payload, nominal strength); payload therefore
@@ -36,8 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import euler_rpy, quat_to_rot  # noqa: F401  (quat_to_rot re-exported)
-from . import go1 as G
-from . import mpc as M
+from . import go1, mpc
 
 GAIN_NAMES = ("body_height", "step_freq", "gait_phase", "gait_offset", "gait_bound", "swing_height", "stance_width")
 GAIN_LOW = (-0.15, 2.0, 0.0, 0.0, 0.0, 0.07, 0.15)
@@ -55,7 +53,7 @@ GAIT_NAMES = ("pronk", "trot", "bound", "pace", "gallop")
 BASE_HEIGHT = 0.30  # trunk CoM height at body_height = 0 (walk-these-ways base_height_target)
 DURATION = 0.5  # stance fraction
 KP, KD = 20.0, 0.5
-MAX_REACH = G.THIGH_LEN + G.CALF_LEN - 0.01
+MAX_REACH = go1.THIGH_LEN + go1.CALF_LEN - 0.01
 
 
 class CtrlState(NamedTuple):
@@ -96,9 +94,9 @@ def foot_phases(clock, gait):
 def leg_fk(q3, side):
     """Foot centre relative to the hip joint, trunk frame; q3 = (hip, thigh, calf)."""
     q0, q1, q2 = q3[0], q3[1], q3[2]
-    xp = -G.THIGH_LEN * jnp.sin(q1) - G.CALF_LEN * jnp.sin(q1 + q2)
-    zp = -G.THIGH_LEN * jnp.cos(q1) - G.CALF_LEN * jnp.cos(q1 + q2)
-    yp = side * G.HIP_OFFSET
+    xp = -go1.THIGH_LEN * jnp.sin(q1) - go1.CALF_LEN * jnp.sin(q1 + q2)
+    zp = -go1.THIGH_LEN * jnp.cos(q1) - go1.CALF_LEN * jnp.cos(q1 + q2)
+    yp = side * go1.HIP_OFFSET
     c, s = jnp.cos(q0), jnp.sin(q0)
     return jnp.stack([xp, c * yp - s * zp, s * yp + c * zp])
 
@@ -106,7 +104,7 @@ def leg_fk(q3, side):
 def leg_ik(p, side):
     """Joint angles (hip, thigh, calf) putting the foot centre at ``p`` (hip-joint frame);
     out-of-reach targets are pulled back onto the workspace boundary."""
-    l1, a, b = G.HIP_OFFSET, G.THIGH_LEN, G.CALF_LEN
+    l1, a, b = go1.HIP_OFFSET, go1.THIGH_LEN, go1.CALF_LEN
     py, pz = p[1], p[2]
     r_yz = jnp.sqrt(jnp.maximum(py**2 + pz**2, (l1 + 1e-3) ** 2))
     zp = -jnp.sqrt(r_yz**2 - l1**2)
@@ -136,6 +134,10 @@ class Tuning(NamedTuple):
 
     k_raibert: float = 0.08  # s, foothold shift per m/s of velocity error (forward)
     k_raibert_y: float = 0.175  # s, the same, lateral (capture point sqrt(h / g) at h = 0.3 m)
+    td_depth: float = 0.005  # m, the swing ends this far below the ground so the foot lands
+    predict: float = 0.5  # stance spring centred this many control periods ahead
+    mu_assumed: float = 0.5  # friction cone the controller keeps its stance forces in
+    # one-step balance controller (stance_ctrl="wls")
     kp_z: float = 80.0  # 1/s^2 height PD (acceleration units)
     kd_z: float = 10.0  # 1/s
     kp_att: float = 200.0  # roll/pitch PD, Nm/rad
@@ -144,38 +146,30 @@ class Tuning(NamedTuple):
     kp_wz: float = 1.0  # Nm s/rad yaw-rate P
     ki_v: float = 4.0  # 1/s^2 horizontal velocity I
     ki_wz: float = 2.0  # Nm/rad yaw-rate I
-    int_max: float = 0.5  # clip of each integral (m/s s or rad)
-    mu_assumed: float = 0.5  # friction cone the controller keeps its stance forces in
-    td_depth: float = 0.005  # m, the swing ends this far below the ground so the foot lands
-    damp_comp: float = 0.0  # fraction of the servo damping cancelled in stance
-    predict: float = 0.5  # stance spring centred this many control periods ahead
-    level_swing: float = 0.0  # 1: swing heights follow the level ground under a tilted trunk
-    ff_flight: float = 1.0  # 1: weight feed-forward scaled up for the flight phases of the gait
-    alloc6: float = 1.0  # 1: 6-D wrench allocation over all force components (0: vertical LS + P)
-    w_fxy: float = 1.0  # its weights: horizontal force (vertical force 10, yaw moment 1)
+    int_max: float = 0.5  # clip of each integral (m/s s or rad); also the MPC's tracking-error offset
+    w_fxy: float = 1.0  # wrench-allocation weights: horizontal force (vertical force 10, yaw moment 1)
     w_m: float = 10.0  # roll/pitch moment
-    level_swing_xy: float = 0.0  # 1: also rotate the swing xy into the tilted trunk frame
-    # model-predictive stance controller (stance="mpc"): weights of its condensed cost (mpc.MPCWeights)
-    m_rp: float = M.MPCWeights._field_defaults["w_rp"]
-    m_yaw: float = M.MPCWeights._field_defaults["w_yaw"]
-    m_xy: float = M.MPCWeights._field_defaults["w_xy"]
-    m_z: float = M.MPCWeights._field_defaults["w_z"]
-    m_wxy: float = M.MPCWeights._field_defaults["w_wxy"]
-    m_wz: float = M.MPCWeights._field_defaults["w_wz"]
-    m_vxy: float = M.MPCWeights._field_defaults["w_vxy"]
-    m_vz: float = M.MPCWeights._field_defaults["w_vz"]
-    m_alpha: float = M.MPCWeights._field_defaults["alpha"]
+    # model-predictive stance controller (stance_ctrl="mpc"): weights of its condensed cost (mpc.MPCWeights)
+    m_rp: float = mpc.MPCWeights._field_defaults["w_rp"]
+    m_yaw: float = mpc.MPCWeights._field_defaults["w_yaw"]
+    m_xy: float = mpc.MPCWeights._field_defaults["w_xy"]
+    m_z: float = mpc.MPCWeights._field_defaults["w_z"]
+    m_wxy: float = mpc.MPCWeights._field_defaults["w_wxy"]
+    m_wz: float = mpc.MPCWeights._field_defaults["w_wz"]
+    m_vxy: float = mpc.MPCWeights._field_defaults["w_vxy"]
+    m_vz: float = mpc.MPCWeights._field_defaults["w_vz"]
+    m_alpha: float = mpc.MPCWeights._field_defaults["alpha"]
     m_inertia: float = 1.0  # scale of the model's composite inertia (mpc.srb_inertia)
-    mpc_level_swing: float = 0.5  # level_swing used with the MPC stance controller
+    swing_level: float = 0.5  # fraction of the trunk tilt the MPC controller's swing heights correct
     mpc_accel: float = 3.0  # m/s^2, rate limit of the linear velocity command (MPC)
     mpc_yaw_accel: float = 6.0  # rad/s^2, rate limit of the yaw-rate command (MPC)
 
-    def mpc_weights(self) -> M.MPCWeights:
-        return M.MPCWeights(self.m_rp, self.m_yaw, self.m_xy, self.m_z, self.m_wxy, self.m_wz, self.m_vxy,
-                            self.m_vz, self.m_alpha)
+    def mpc_weights(self) -> mpc.MPCWeights:
+        return mpc.MPCWeights(self.m_rp, self.m_yaw, self.m_xy, self.m_z, self.m_wxy, self.m_wz, self.m_vxy,
+                              self.m_vz, self.m_alpha)
 
 
-def init_ctrl_state(foot_pos=None, horizon: int = M.HORIZON) -> CtrlState:
+def init_ctrl_state(foot_pos=None, horizon: int = mpc.HORIZON) -> CtrlState:
     """Controller state at rest: clock 0, all feet down (``foot_pos`` (4, 2) their trunk-frame xy),
     no MPC plan yet (``horizon`` = MPC steps per gait cycle)."""
     if foot_pos is None:
@@ -208,24 +202,55 @@ def mpc_plan(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float = 0
     stance = ph < DURATION
     R = quat_to_rot(obs.quat)
     roll, pitch, yaw = euler_rpy(R)
-    Rz = M.rot_z(yaw)
+    Rz = mpc.rot_z(yaw)
     R_rp = Rz.T @ R
-    side = jnp.asarray(G.SIDE, jnp.float32)
-    hip = jnp.asarray(G.HIP_POS, jnp.float32)
+    side = jnp.asarray(go1.SIDE, jnp.float32)
+    hip = jnp.asarray(go1.HIP_POS, jnp.float32)
     feet = (jax.vmap(leg_fk)(obs.q.reshape(4, 3), side) + hip) @ R_rp.T  # level heading frame
     command = ramped_command(command, cstate, ctrl_dt, tn)
     v_cmd, wz_cmd = command[:2], command[2]
     nom_xy = jnp.stack([hip[:, 0], side * width / 2.0], axis=1)
     u = v_cmd[None, :] + wz_cmd * jnp.stack([-nom_xy[:, 1], nom_xy[:, 0]], axis=1)
-    inp = M.MPCInput(rp=jnp.stack([roll, pitch]), omega=Rz.T @ (R @ obs.ang_vel), vel=Rz.T @ obs.lin_vel,
+    inp = mpc.MPCInput(rp=jnp.stack([roll, pitch]), omega=Rz.T @ (R @ obs.ang_vel), vel=Rz.T @ obs.lin_vel,
                      height=obs.height, feet=feet, stance=stance, phase=ph, freq=freq,
                      touchdown=nom_xy + 0.5 * u * (DURATION / freq), v_cmd=v_cmd, wz_cmd=wz_cmd,
                      h_des=BASE_HEIGHT + b[0], offset=cstate.v_int)
-    prob = M.build_problem(inp, tn.mpc_weights(), G.TOTAL_MASS, tn.m_inertia * M.srb_inertia(), tn.mu_assumed,
+    prob = mpc.build_problem(inp, tn.mpc_weights(), go1.TOTAL_MASS, tn.m_inertia * mpc.srb_inertia(), tn.mu_assumed,
                            n=cstate.lam.shape[0], duration=DURATION)
-    sol = M.solve(prob, lam0=cstate.lam, iters=iters)
+    sol = mpc.solve(prob, lam0=cstate.lam, iters=iters)
     f_plan = jnp.einsum("ij,skj->ski", Rz, sol.forces)  # heading -> world
     return cstate._replace(f_plan=f_plan, c_plan=stance, lam=sol.lam)
+
+
+def wls_forces(gait, h_des, obs: Obs, R, Rz, p_level, stance, v_err, wz_err, v_int, tn: Tuning):
+    """Ground-reaction forces (4, 3), world frame, of the one-step balance controller: the desired
+    wrench (height PD with the nominal weight as feed-forward, scaled by 1 / (fraction of the cycle
+    with a foot down) for gaits with flight phases; roll/pitch PD; horizontal velocity PI; yaw-rate
+    PI) distributed over all three force components of the stance feet by weighted least squares
+    (so horizontal forces help with the moments a diagonal pair cannot make with vertical forces),
+    then kept in the assumed friction cone."""
+    m_nom = go1.TOTAL_MASS
+    st = stance.astype(jnp.float32)
+    roll, pitch, _ = euler_rpy(R)
+    grid = jnp.arange(40, dtype=jnp.float32) / 40.0
+    covered = jnp.mean(jnp.any(jax.vmap(lambda c: foot_phases(c, gait))(grid) < DURATION, axis=1))
+    g_ff = 9.81 / jnp.maximum(covered, 0.25)
+    fz = m_nom * (g_ff + tn.kp_z * (h_des - obs.height) - tn.kd_z * obs.lin_vel[2])
+    fz = jnp.clip(fz, 0.0, 3.0 * m_nom * 9.81) * (jnp.sum(st) > 0)
+    mx = -tn.kp_att * roll - tn.kd_att * obs.ang_vel[0]
+    my = -tn.kp_att * pitch - tn.kd_att * obs.ang_vel[1]
+    a_xy = tn.kp_v * (-v_err) + tn.ki_v * v_int[:2]  # heading frame
+    mz = tn.kp_wz * wz_err + tn.ki_wz * v_int[2]
+    wrench = jnp.concatenate([m_nom * a_xy, jnp.stack([fz, mx, my, mz])])  # heading-level frame
+    A6 = jnp.concatenate([jnp.tile(jnp.eye(3), (1, 4)), jnp.concatenate(list(jax.vmap(mpc.skew)(p_level)), axis=1)])
+    A6 = A6 * jnp.repeat(st, 3)[None, :]  # (6, 12)
+    Qw = jnp.array([tn.w_fxy, tn.w_fxy, 10.0, tn.w_m, tn.w_m, 1.0])
+    H = A6.T @ (Qw[:, None] * A6) + 1e-3 * jnp.eye(12)
+    f6 = jnp.linalg.solve(H, A6.T @ (Qw * wrench)).reshape(4, 3) * st[:, None]
+    fz_i = jnp.clip(f6[:, 2], 0.0, 2.0 * m_nom * 9.81)
+    fh = f6[:, :2] @ Rz[:2, :2].T  # heading -> world
+    fh = fh * jnp.minimum(1.0, tn.mu_assumed * fz_i[:, None] / jnp.maximum(jnp.linalg.norm(fh, axis=1, keepdims=True), 1e-6))
+    return jnp.concatenate([fh, fz_i[:, None]], axis=1)
 
 
 def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float = 0.02, tuning: Tuning = Tuning(),
@@ -235,17 +260,18 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     in the heading frame.  Returns (q_des (12,), new CtrlState).
 
     stance_ctrl (static): "mpc" = model-predictive ground-reaction forces (:mod:`mpc`), "wls" =
-    the one-step weighted-least-squares balance controller.  plan (static, MPC only): solve a new
-    MPC problem at this call (``mpc_iters`` QP iterations); otherwise the stored plan's forces are
-    mapped through the current leg Jacobians (the system plans once per 20 ms control step)."""
+    the one-step weighted-least-squares balance controller (:func:`wls_forces`).  plan (static,
+    MPC only): solve a new MPC problem at this call (``mpc_iters`` QP iterations); otherwise the
+    stored plan's forces are mapped through the current leg Jacobians (the system plans once per
+    20 ms control step)."""
     if stance_ctrl not in STANCE_CONTROLLERS:
         raise ValueError(f"stance_ctrl must be one of {STANCE_CONTROLLERS}, got {stance_ctrl!r}")
-    if stance_ctrl == "mpc" and plan:
-        cstate = mpc_plan(behaviour, command, obs, cstate, ctrl_dt, tuning, mpc_iters)
+    use_mpc = stance_ctrl == "mpc"
     tn = tuning
-    if stance_ctrl == "mpc":  # rate-limited command, swing heights partly levelled
-        command = ramped_command(command, cstate, ctrl_dt, tn)
-        tn = tn._replace(level_swing=tn.mpc_level_swing)
+    if use_mpc:
+        if plan:
+            cstate = mpc_plan(behaviour, command, obs, cstate, ctrl_dt, tuning, mpc_iters)
+        command = ramped_command(command, cstate, ctrl_dt, tn)  # the MPC follows a rate-limited command
     b = jnp.asarray(behaviour, jnp.float32)
     height_cmd, freq, swing_h, width = b[0], b[1], b[5], b[6]
     gait = snap_gait(b[2:5])
@@ -258,21 +284,19 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     t_stance = DURATION / freq
 
     R = quat_to_rot(obs.quat)
-    roll, pitch, yaw = euler_rpy(R)
-    cy, sy = jnp.cos(yaw), jnp.sin(yaw)
-    v_head = jnp.array([cy * obs.lin_vel[0] + sy * obs.lin_vel[1], -sy * obs.lin_vel[0] + cy * obs.lin_vel[1]])
+    _, _, yaw = euler_rpy(R)
+    Rz = mpc.rot_z(yaw)
+    R_rp = Rz.T @ R  # level heading frame L (centred on the trunk origin) <- trunk frame
+    v_head = (Rz.T @ obs.lin_vel)[:2]
     v_cmd, wz_cmd = command[:2], command[2]
     wz = (R @ obs.ang_vel)[2]
 
-    side = jnp.asarray(G.SIDE, jnp.float32)
-    hip = jnp.asarray(G.HIP_POS, jnp.float32)  # (4, 3)
+    side = jnp.asarray(go1.SIDE, jnp.float32)
+    hip = jnp.asarray(go1.HIP_POS, jnp.float32)  # (4, 3)
     q_meas = obs.q.reshape(4, 3)
     p_meas = jax.vmap(leg_fk)(q_meas, side) + hip  # feet relative to the trunk origin, trunk frame
 
-    # ---- swing legs: position targets (liftoff point -> Raibert foothold), then IK ----
-    # targets live in the level heading frame L centred on the trunk origin; R_rp = Rz(yaw)^T R
-    Rz = jnp.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    R_rp = Rz.T @ R
+    # ---- swing legs: position targets in L (liftoff point -> Raibert foothold), then IK ----
     p_level = p_meas @ R_rp.T  # each row R_rp p
     lifted = cstate.stance & ~stance  # stance -> swing this step: remember where the foot left
     lift_xy = jnp.where(lifted[:, None], p_level[:, :2], cstate.lift_xy)
@@ -282,87 +306,41 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     td_xy = nom_xy + 0.5 * u * t_stance + jnp.stack([tn.k_raibert * v_err[0], tn.k_raibert_y * v_err[1]])[None, :]
     sw = smoothstep(s_sw)[:, None]
     swing_xy = lift_xy + (td_xy - lift_xy) * sw
-    ground = -(obs.height - G.FOOT_RADIUS)  # foot-centre height of the flat ground in L
+    ground = -(obs.height - go1.FOOT_RADIUS)  # foot-centre height of the flat ground in L
     swing_z = ground - tn.td_depth * s_sw + swing_h * jnp.sin(jnp.pi * s_sw)
     swing_p = jnp.concatenate([swing_xy, swing_z[:, None]], axis=1)
-    # back to the trunk frame; only the height is corrected for the trunk tilt (rotating the swing
-    # legs against the roll couples the heavy legs' reaction torques back into the roll)
-    swing_tilted = swing_p @ R_rp
-    swing_p = swing_p.at[:, 2].set(tn.level_swing * swing_tilted[:, 2] + (1.0 - tn.level_swing) * swing_p[:, 2])
-    swing_p = swing_p.at[:, :2].set(tn.level_swing_xy * swing_tilted[:, :2] + (1.0 - tn.level_swing_xy) * swing_p[:, :2])
+    # back to the trunk frame: the xy targets stay as planned (rotating the swing legs against the
+    # roll couples the heavy legs' reaction torques back into it); the MPC controller corrects the
+    # heights for a fraction of the trunk tilt (a pitched trunk otherwise makes the front feet land
+    # early in bound)
+    if use_mpc:
+        swing_p = swing_p.at[:, 2].add(tn.swing_level * ((swing_p @ R_rp)[:, 2] - swing_p[:, 2]))
     q_swing = jax.vmap(leg_ik)(swing_p - hip, side)  # (4, 3)
 
-    # ---- stance legs: virtual-model forces -> joint torques ----
-    m_nom = G.TOTAL_MASS
-    st = stance.astype(jnp.float32)
-    n_st = jnp.maximum(jnp.sum(st), 1.0)
-    vz = obs.lin_vel[2]
-    # weight feed-forward: the stance feet must carry m g on average over the gait cycle, so gaits
-    # with flight phases (pronk, gallop) push m g / (fraction of the cycle with a foot down)
-    grid = jnp.arange(40, dtype=jnp.float32) / 40.0
-    covered = jnp.mean(jnp.any(jax.vmap(lambda c: foot_phases(c, gait))(grid) < DURATION, axis=1))
-    g_ff = 9.81 * (1.0 + tn.ff_flight * (1.0 / jnp.maximum(covered, 0.25) - 1.0))
-    fz = m_nom * (g_ff + tn.kp_z * (h_des - obs.height) - tn.kd_z * vz)
-    fz = jnp.clip(fz, 0.0, 3.0 * m_nom * 9.81) * (jnp.sum(st) > 0)
-    w_body = obs.ang_vel
-    mx = -tn.kp_att * roll - tn.kd_att * w_body[0]
-    my = -tn.kp_att * pitch - tn.kd_att * w_body[1]
-    # vertical-force distribution: [sum f = fz, sum y f = mx, -sum x f = my] over the stance feet
-    A = jnp.stack([st, st * p_level[:, 1], -st * p_level[:, 0]])  # (3, 4)
-    pinv = A.T @ jnp.linalg.inv(A @ A.T + 1e-4 * jnp.eye(3))  # (4, 3)
-    f_lift = pinv @ jnp.array([fz, 0.0, 0.0])
-    f_mom = pinv @ jnp.array([0.0, mx, my])
-    # scale the moment part down so no stance foot has to pull (the weight support has priority)
-    ratio = jnp.where((f_mom < -1e-6) & stance, f_lift / jnp.maximum(-f_mom, 1e-6), jnp.inf)
-    alpha = jnp.clip(jnp.min(ratio), 0.0, 1.0)
-    f_vert = jnp.clip(f_lift + alpha * f_mom, 0.0, 2.0 * m_nom * 9.81) * st
+    # ---- stance legs: ground-reaction forces -> joint torques ----
     e3 = jnp.concatenate([v_cmd - v_head, (wz_cmd - wz)[None]])
     v_int = jnp.clip(cstate.v_int + ctrl_dt * e3, -tn.int_max, tn.int_max)
-    a_xy = tn.kp_v * (-v_err) + tn.ki_v * v_int[:2]  # heading frame
-    f_xy = m_nom * jnp.array([cy * a_xy[0] - sy * a_xy[1], sy * a_xy[0] + cy * a_xy[1]])  # world
-    mz = tn.kp_wz * (wz_cmd - wz) + tn.ki_wz * v_int[2]
-    r2 = jnp.sum(st * (p_level[:, 0] ** 2 + p_level[:, 1] ** 2)) + 1e-3
-    f_yaw = (mz / r2) * jnp.stack([-p_level[:, 1], p_level[:, 0]], axis=1) @ Rz[:2, :2].T  # heading -> world
-    f_h = (f_xy[None, :] / n_st + f_yaw) * st[:, None]
-    # keep the horizontal force inside the assumed friction cone
-    f_h_norm = jnp.linalg.norm(f_h, axis=1, keepdims=True)
-    f_h = f_h * jnp.minimum(1.0, tn.mu_assumed * f_vert[:, None] / jnp.maximum(f_h_norm, 1e-6))
-    f_world = jnp.concatenate([f_h, f_vert[:, None]], axis=1)  # ground reaction per foot (4, 3)
-    # alternative: full 6-D wrench allocation (weighted least squares over all 3 force components of
-    # the stance feet), so that horizontal forces help with the roll/pitch moments a diagonal pair
-    # cannot make with vertical forces alone (MIT-Cheetah-style balance controller)
-    a_head = jnp.concatenate([a_xy, jnp.array([fz / m_nom])])
-    wrench = jnp.concatenate([m_nom * a_head, jnp.array([mx, my, mz])])  # heading-level frame
-    skew = jax.vmap(lambda r: jnp.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]]))(p_level)
-    A6 = jnp.concatenate([jnp.tile(jnp.eye(3), (1, 4)), jnp.concatenate(list(skew), axis=1)], axis=0)  # (6, 12)
-    A6 = A6 * jnp.repeat(st, 3)[None, :]
-    Qw = jnp.array([tn.w_fxy, tn.w_fxy, 10.0, tn.w_m, tn.w_m, 1.0])
-    H = A6.T @ (Qw[:, None] * A6) + 1e-3 * jnp.eye(12)
-    f6 = jnp.linalg.solve(H, A6.T @ (Qw * wrench)).reshape(4, 3) * st[:, None]
-    f6z = jnp.clip(f6[:, 2], 0.0, 2.0 * m_nom * 9.81)
-    f6h = f6[:, :2] @ Rz[:2, :2].T  # heading -> world
-    f6h = f6h * jnp.minimum(1.0, tn.mu_assumed * f6z[:, None] / jnp.maximum(jnp.linalg.norm(f6h, axis=1, keepdims=True), 1e-6))
-    f6w = jnp.concatenate([f6h, f6z[:, None]], axis=1)
-    f_world = tn.alloc6 * f6w + (1.0 - tn.alloc6) * f_world
-    f_plan, c_plan, lam = cstate.f_plan, cstate.c_plan, cstate.lam
-    if stance_ctrl == "mpc":
+    st = stance.astype(jnp.float32)
+    if use_mpc:
         # a foot that touched down after the plan was made gets the plan's second-step force
-        f_world = jnp.where(c_plan[:, None], f_plan[0], f_plan[1]) * st[:, None]
+        f_world = jnp.where(cstate.c_plan[:, None], cstate.f_plan[0], cstate.f_plan[1]) * st[:, None]
+    else:
+        f_world = wls_forces(gait, h_des, obs, R, Rz, p_level, stance, v_err, wz_cmd - wz, v_int, tn)
     f_trunk = f_world @ R  # each row R^T f
     J = jax.vmap(_leg_jac)(q_meas, side)  # (4, 3, 3)
     tau = -jnp.einsum("lij,li->lj", J, f_trunk)  # (4, 3)
-    lim = jnp.asarray(G.TORQUE_LIMIT).reshape(4, 3)
+    lim = jnp.asarray(go1.TORQUE_LIMIT).reshape(4, 3)
     tau = jnp.clip(tau, -lim, lim)
     # the PD servo then produces tau over the control period: its spring is centred on the
-    # configuration predicted for mid-period and its damping is cancelled at the sample time
-    q_stance = q_meas + obs.qd.reshape(4, 3) * (tn.predict * ctrl_dt) + (tau + tn.damp_comp * KD * obs.qd.reshape(4, 3)) / KP
+    # configuration predicted ``predict`` periods ahead
+    q_stance = q_meas + obs.qd.reshape(4, 3) * (tn.predict * ctrl_dt) + tau / KP
 
     q_des = jnp.where(stance[:, None], q_stance, q_swing)
-    return q_des.reshape(12), CtrlState(clock=clock, stance=stance, lift_xy=lift_xy, v_int=v_int, f_plan=f_plan,
-                                        c_plan=c_plan, lam=lam, cmd=command if stance_ctrl == "mpc" else cstate.cmd)
+    return q_des.reshape(12), cstate._replace(clock=clock, stance=stance, lift_xy=lift_xy, v_int=v_int,
+                                              cmd=command if use_mpc else cstate.cmd)
 
 
 def pd_torque(q_des, q, qd, motor_strength):
     """Joint torques of the PD servo: motor_strength * clip(Kp (q_des - q) - Kd qd, +-limit)."""
-    lim = jnp.asarray(G.TORQUE_LIMIT)
+    lim = jnp.asarray(go1.TORQUE_LIMIT)
     return motor_strength * jnp.clip(KP * (q_des - q) - KD * qd, -lim, lim)

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from . import go1 as G
+from . import go1
 from .qp import solve_box_qp
 
 HORIZON = 10  # MPC steps per gait cycle
@@ -55,11 +55,11 @@ def srb_inertia(height: float = 0.30, width: float = 0.275) -> np.ndarray:
     feet under the hips at trunk height ``height`` and stance width ``width``."""
     from .gait import leg_ik
 
-    m = G.mj_model()
+    m = go1.mj_model()
     d = mujoco.MjData(m)
-    feet = np.stack([G.HIP_POS[:, 0], G.SIDE * width / 2.0, np.full(4, -(height - G.FOOT_RADIUS))], axis=1)
+    feet = np.stack([go1.HIP_POS[:, 0], go1.SIDE * width / 2.0, np.full(4, -(height - go1.FOOT_RADIUS))], axis=1)
     with jax.ensure_compile_time_eval():  # a constant, also when first needed inside a trace
-        q = np.concatenate([np.asarray(leg_ik(jnp.asarray(feet[i] - G.HIP_POS[i]), float(G.SIDE[i]))) for i in range(4)])
+        q = np.concatenate([np.asarray(leg_ik(jnp.asarray(feet[i] - go1.HIP_POS[i]), float(go1.SIDE[i]))) for i in range(4)])
     d.qpos[:] = np.concatenate([[0.0, 0.0, height, 1.0, 0.0, 0.0, 0.0], q])
     mujoco.mj_forward(m, d)
     mass = m.body_mass[1:]
@@ -171,7 +171,7 @@ def build_problem(inp: MPCInput, weights: MPCWeights, mass: float, inertia, mu, 
     t_td = (1.0 - inp.phase) / inp.freq  # next touchdown time
     p_td = jax.vmap(lambda t: arc_displacement(inp.v_cmd, inp.wz_cmd, t))(t_td)  # (4, 2)
     td_xy = p_td + jax.vmap(lambda t, x: rot_z(inp.wz_cmd * t)[:2, :2] @ x)(t_td, inp.touchdown)
-    td = jnp.concatenate([td_xy, jnp.full((4, 1), -(inp.h_des - G.FOOT_RADIUS))], axis=1)
+    td = jnp.concatenate([td_xy, jnp.full((4, 1), -(inp.h_des - go1.FOOT_RADIUS))], axis=1)
     keep = inp.stance[None, :] & (t_mid[:, None] < t_lo[None, :])  # (N, 4) still on its current spot
     foot_k = jnp.where(keep[..., None], inp.feet[None], td[None])  # (N, 4, 3)
     p_c = jax.vmap(lambda t: arc_displacement(inp.v_cmd, inp.wz_cmd, t))(t_mid)  # (N, 2)

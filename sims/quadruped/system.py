@@ -20,8 +20,7 @@ from mujoco import mjx
 
 from occam_jax.system import Box, Context, ParamSpace, Segment, System
 
-from . import gait as C
-from . import go1 as G
+from . import gait, go1
 
 PARAM_NAMES = ("payload", "motor_strength", "friction", "restitution")
 # paper Table 9; restitution full-box high 0.5 as in the authors' code (the table's 5.0 is a typo)
@@ -33,7 +32,7 @@ PARAM_SPACE = ParamSpace(
 NOMINAL_PARAMS = (0.0, 1.0, 1.0, 0.2)
 METRIC_NAMES = ("vx_error", "vy_error", "wz_error", "torque", "survived")
 HISTORY_NAMES = ("vel_x", "vel_y", "vel_z", "ang_vel_x", "ang_vel_y", "ang_vel_z") + tuple(
-    f"tau_{leg}_{j}" for leg in G.LEG_NAMES for j in ("hip", "thigh", "calf")
+    f"tau_{leg}_{j}" for leg in go1.LEG_NAMES for j in ("hip", "thigh", "calf")
 )
 TEST_COMMANDS = ((0.2, 0.2, 0.0), (0.5, 0.0, 0.0), (0.75, 0.0, 0.3), (1.0, 0.0, 0.0), (2.0, 0.0, 0.0),
                  (0.2, 0.0, 1.0), (0.0, 0.5, 0.0), (1.0, 0.0, 2.0))
@@ -51,7 +50,7 @@ class QuadrupedState(NamedTuple):
     qpos: jax.Array
     qvel: jax.Array
     qacc_warmstart: jax.Array
-    ctrl: C.CtrlState
+    ctrl: gait.CtrlState
     crashed: jax.Array
     t: jax.Array
 
@@ -72,10 +71,10 @@ def _finite_tree(tree):
 
 def _stand_pose(height: float, width: float):
     """Joint angles with all feet on the ground under the hips (stance width ``width``)."""
-    side, hip = G.SIDE, G.HIP_POS
-    foot = np.stack([hip[:, 0], side * width / 2.0, np.full(4, -(height - G.FOOT_RADIUS))], axis=1)
+    side, hip = go1.SIDE, go1.HIP_POS
+    foot = np.stack([hip[:, 0], side * width / 2.0, np.full(4, -(height - go1.FOOT_RADIUS))], axis=1)
     with jax.ensure_compile_time_eval():  # constants: evaluate eagerly even inside a jit trace
-        q = jax.vmap(C.leg_ik)(jnp.asarray(foot - hip, jnp.float32), jnp.asarray(side, jnp.float32))
+        q = jax.vmap(gait.leg_ik)(jnp.asarray(foot - hip, jnp.float32), jnp.asarray(side, jnp.float32))
         return np.asarray(q).reshape(12), foot[:, :2].astype(np.float32)
 
 
@@ -85,9 +84,9 @@ class QuadrupedSystem(System):
 
     name: str = "quadruped"
     params: ParamSpace = PARAM_SPACE
-    gain_names: tuple[str, ...] = C.GAIN_NAMES
-    gains: Box = Box(low=C.GAIN_LOW, high=C.GAIN_HIGH)
-    nominal_gains: tuple[float, ...] = C.NOMINAL_GAINS
+    gain_names: tuple[str, ...] = gait.GAIN_NAMES
+    gains: Box = Box(low=gait.GAIN_LOW, high=gait.GAIN_HIGH)
+    nominal_gains: tuple[float, ...] = gait.NOMINAL_GAINS
     metric_names: tuple[str, ...] = METRIC_NAMES
     invert_metrics: tuple[bool, ...] = (True, True, True, True, False)
     cost_weights: tuple[float, ...] = (0.3, 0.3, 0.3, 0.1, 0.0)
@@ -100,7 +99,7 @@ class QuadrupedSystem(System):
     dt: float = 0.005  # physics step (s)
     decimation: int = 4  # physics steps per control (logging) step (50 Hz)
     policy_decimation: int = 1  # physics steps per gait-controller call (1 = 200 Hz; 4 = the old 50 Hz)
-    tuning: C.Tuning = C.Tuning()  # the gait controller's fixed inner-loop constants
+    tuning: gait.Tuning = gait.Tuning()  # the gait controller's fixed inner-loop constants
     stance_controller: str = "mpc"  # "mpc": model-predictive stance forces (planned every control step); "wls": one-step balance
     mpc_horizon: int = 10  # MPC steps per gait cycle
     mpc_iters: int = 40  # QP iterations per plan (warm-started)
@@ -110,8 +109,8 @@ class QuadrupedSystem(System):
     ls_iterations: int = 5
     crash_height: float = 0.12  # m, trunk height below which the robot has fallen
     crash_tilt: float = 1.0  # rad, trunk tilt (angle of its z axis from vertical) beyond which it fell
-    sample_low: tuple[float, ...] = C.SAMPLE_LOW  # sub-box of the gain box random behaviours come from
-    sample_high: tuple[float, ...] = C.SAMPLE_HIGH
+    sample_low: tuple[float, ...] = gait.SAMPLE_LOW  # sub-box of the gain box random behaviours come from
+    sample_high: tuple[float, ...] = gait.SAMPLE_HIGH
     task_low: tuple[float, float, float] = (-1.0, -0.6, -1.5)
     task_high: tuple[float, float, float] = (2.0, 0.6, 1.5)
 
@@ -120,8 +119,8 @@ class QuadrupedSystem(System):
             raise ValueError("decimation must be >= 1 and segment_steps >= history_length")
         if self.policy_decimation < 1 or self.decimation % self.policy_decimation:
             raise ValueError("policy_decimation must divide decimation")
-        if self.stance_controller not in C.STANCE_CONTROLLERS:
-            raise ValueError(f"stance_controller must be one of {C.STANCE_CONTROLLERS}")
+        if self.stance_controller not in gait.STANCE_CONTROLLERS:
+            raise ValueError(f"stance_controller must be one of {gait.STANCE_CONTROLLERS}")
         if not self.gains.contains([self.sample_low, self.sample_high], atol=1e-6).all():
             raise ValueError("the behaviour sampling box must lie inside the gain box")
 
@@ -152,20 +151,20 @@ class QuadrupedSystem(System):
         of the five discrete gaits (pronk, trot, bound, pace, gallop), uniformly."""
         k_u, k_g = jax.random.split(key)
         g = Box(low=self.sample_low, high=self.sample_high).sample(k_u)
-        triple = jnp.asarray(C.GAITS)[jax.random.randint(k_g, (), 0, len(C.GAITS))]
+        triple = jnp.asarray(gait.GAITS)[jax.random.randint(k_g, (), 0, len(gait.GAITS))]
         return g.at[2:5].set(triple)
 
     def init_state(self, params, task, key) -> QuadrupedState:
         """Standing at rest, all feet on the ground, trunk at the nominal height, clock 0."""
         del params, task, key
-        h = C.BASE_HEIGHT + self.nominal_gains[0]
+        h = gait.BASE_HEIGHT + self.nominal_gains[0]
         q, feet = _stand_pose(h, self.nominal_gains[6])
         qpos = jnp.concatenate([jnp.array([0.0, 0.0, h, 1.0, 0.0, 0.0, 0.0], jnp.float32), jnp.asarray(q)])
         return QuadrupedState(
             qpos=qpos,
             qvel=jnp.zeros((18,), jnp.float32),
             qacc_warmstart=jnp.zeros((18,), jnp.float32),
-            ctrl=C.init_ctrl_state(jnp.asarray(feet), self.mpc_horizon),
+            ctrl=gait.init_ctrl_state(jnp.asarray(feet), self.mpc_horizon),
             crashed=jnp.zeros((), bool),
             t=jnp.zeros((), jnp.float32),
         )
@@ -191,11 +190,11 @@ class QuadrupedSystem(System):
         lo, hi = self.gains.arrays()
         gains = jnp.clip(jnp.asarray(gains, jnp.float32), lo, hi)
         cmd = jnp.asarray(task, jnp.float32)
-        model = G.robot_model(params, *self._mj())
+        model = go1.robot_model(params, *self._mj())
         strength = params[1]
-        d0 = G.mjx_data(*self._mj()).replace(qpos=state.qpos, qvel=state.qvel, qacc_warmstart=state.qacc_warmstart)
+        d0 = go1.mjx_data(*self._mj()).replace(qpos=state.qpos, qvel=state.qvel, qacc_warmstart=state.qacc_warmstart)
         cos_tilt = float(np.cos(self.crash_tilt))
-        worst_tau = float(np.linalg.norm(G.TORQUE_LIMIT))
+        worst_tau = float(np.linalg.norm(go1.TORQUE_LIMIT))
 
         pol = self.policy_decimation
         tuning = self.tuning if tuning is None else tuning
@@ -205,23 +204,23 @@ class QuadrupedSystem(System):
             # attitude feedback sees the state at 200 Hz); the PD servo runs every physics step
             def sub(carry, _):
                 d, tau_sum, q_des = carry
-                tau = C.pd_torque(q_des, d.qpos[7:], d.qvel[6:], strength)
+                tau = gait.pd_torque(q_des, d.qpos[7:], d.qvel[6:], strength)
                 d = mjx.step(model, d.replace(ctrl=tau))
                 return (d, tau_sum + tau, q_des), jnp.linalg.norm(tau)
 
             def policy(carry, _):
                 d, cs, tau_sum = carry
-                obs = C.Obs(height=d.qpos[2], quat=d.qpos[3:7], lin_vel=d.qvel[:3], ang_vel=d.qvel[3:6],
+                obs = gait.Obs(height=d.qpos[2], quat=d.qpos[3:7], lin_vel=d.qvel[:3], ang_vel=d.qvel[3:6],
                             q=d.qpos[7:], qd=d.qvel[6:])
-                q_des, cs = C.controller(gains, cmd, obs, cs, ctrl_dt=self.dt * pol, tuning=tuning,
+                q_des, cs = gait.controller(gains, cmd, obs, cs, ctrl_dt=self.dt * pol, tuning=tuning,
                                          stance_ctrl=self.stance_controller, plan=False)
                 (d, tau_sum, _), tau_norm = jax.lax.scan(sub, (d, tau_sum, q_des), None, length=pol)
                 return (d, cs, tau_sum), tau_norm
 
             if self.stance_controller == "mpc":  # plan once per control step, then apply it at every call
-                obs = C.Obs(height=d.qpos[2], quat=d.qpos[3:7], lin_vel=d.qvel[:3], ang_vel=d.qvel[3:6],
+                obs = gait.Obs(height=d.qpos[2], quat=d.qpos[3:7], lin_vel=d.qvel[:3], ang_vel=d.qvel[3:6],
                             q=d.qpos[7:], qd=d.qvel[6:])
-                cs = C.mpc_plan(gains, cmd, obs, cs, ctrl_dt=self.dt * pol, tuning=tuning, iters=self.mpc_iters)
+                cs = gait.mpc_plan(gains, cmd, obs, cs, ctrl_dt=self.dt * pol, tuning=tuning, iters=self.mpc_iters)
             (d, cs, tau_sum), tau_norm = jax.lax.scan(policy, (d, cs, jnp.zeros(12, jnp.float32)), None,
                                                       length=self.decimation // pol)
             return d, cs, tau_sum / self.decimation, jnp.mean(tau_norm)
@@ -230,7 +229,7 @@ class QuadrupedSystem(System):
             d, cs, crashed, t = carry
             d_new, cs_new, tau_mean, tau_norm = physics(d, cs)
 
-            R = C.quat_to_rot(d_new.qpos[3:7] / jnp.linalg.norm(d_new.qpos[3:7]))
+            R = gait.quat_to_rot(d_new.qpos[3:7] / jnp.linalg.norm(d_new.qpos[3:7]))
             v_body = R.T @ d_new.qvel[:3]
             w_body = d_new.qvel[3:6]
             yaw = jnp.arctan2(R[1, 0], R[0, 0])

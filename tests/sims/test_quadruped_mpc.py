@@ -10,8 +10,7 @@ import pytest
 import scipy.optimize as so
 
 from sims.quadruped import GAITS, GAIT_NAMES
-from sims.quadruped import go1 as G
-from sims.quadruped import mpc as M
+from sims.quadruped import go1, mpc
 from sims.quadruped.gait import DURATION, Tuning, foot_phases
 from sims.quadruped.qp import kkt_residual, solve_dense
 
@@ -64,20 +63,20 @@ def test_box_qp_vmaps_and_jits():
 
 
 # --------------------------------------------------------------------------- the MPC problem
-FEET = np.stack([G.HIP_POS[:, 0], G.SIDE * 0.1375, np.full(4, -(0.30 - G.FOOT_RADIUS))], axis=1).astype(np.float32)
+FEET = np.stack([go1.HIP_POS[:, 0], go1.SIDE * 0.1375, np.full(4, -(0.30 - go1.FOOT_RADIUS))], axis=1).astype(np.float32)
 
 
 def _input(stance, phase, cmd=(0.0, 0.0, 0.0), rp=(0.0, 0.0), omega=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0)):
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    return M.MPCInput(rp=f(rp), omega=f(omega), vel=f(vel), height=f(0.30), feet=f(FEET), stance=jnp.asarray(stance),
+    return mpc.MPCInput(rp=f(rp), omega=f(omega), vel=f(vel), height=f(0.30), feet=f(FEET), stance=jnp.asarray(stance),
                       phase=f(phase), freq=f(3.0), touchdown=f(FEET[:, :2]), v_cmd=f(cmd[:2]), wz_cmd=f(cmd[2]),
                       h_des=f(0.30), offset=jnp.zeros(3))
 
 
 @functools.partial(jax.jit, static_argnames=("duration", "iters"))
 def _solve(inp, duration=DURATION, iters=3000, mu=0.5):
-    prob = M.build_problem(inp, Tuning().mpc_weights(), G.TOTAL_MASS, M.srb_inertia(), mu, duration=duration)
-    return prob, M.solve(prob, iters=iters)
+    prob = mpc.build_problem(inp, Tuning().mpc_weights(), go1.TOTAL_MASS, mpc.srb_inertia(), mu, duration=duration)
+    return prob, mpc.solve(prob, iters=iters)
 
 
 def test_standing_forces_carry_the_weight():
@@ -86,14 +85,14 @@ def test_standing_forces_carry_the_weight():
     # equal; so is the first half of the plan (a finite horizon without terminal cost lets
     # the last steps' forces, which hardly move the predicted states, relax)
     prob, sol = _solve(_input([True] * 4, [0.0] * 4), duration=1.0)
-    f = np.asarray(M.forces_of(prob, sol.lam))  # (N, 4, 3)
-    weight = G.TOTAL_MASS * 9.81
+    f = np.asarray(mpc.forces_of(prob, sol.lam))  # (N, 4, 3)
+    weight = go1.TOTAL_MASS * 9.81
     np.testing.assert_allclose(f[0, :, 2].sum(), weight, rtol=0.015)
     np.testing.assert_allclose(f[: len(f) // 2, :, 2].sum(axis=1), weight, rtol=0.03)
     assert np.abs(f[0, :, :2].sum(axis=0)).max() < 0.01 * weight
     np.testing.assert_allclose(f[0, :, 2], weight / 4, rtol=0.05)
     # ... and the planned trajectory stays near the reference (height within 2 cm)
-    p_err, _ = M.predicted_errors(prob, sol.lam)
+    p_err, _ = mpc.predicted_errors(prob, sol.lam)
     assert float(jnp.abs(p_err[:, 2]).max()) < 0.02 and float(jnp.abs(p_err[:, 3:5]).max()) < 0.01
 
 
@@ -105,7 +104,7 @@ def test_forces_in_friction_pyramid_and_zero_in_swing(case):
           "bound_turn": dict(cmd=(0.5, 0.0, 1.0)), "trot_rolled": dict(rp=(0.2, -0.1), omega=(1.0, 0.5, 0.0))}[case]
     mu = 0.5
     prob, sol = _solve(_input(ph < DURATION, ph, **kw), mu=mu)
-    f = np.asarray(M.forces_of(prob, sol.lam))
+    f = np.asarray(mpc.forces_of(prob, sol.lam))
     # the contact schedule the plan used, rebuilt independently from the gait clock
     k = np.arange(f.shape[0])
     contact = np.mod(ph[None, :] + (k[:, None] + 0.5) / f.shape[0], 1.0) < DURATION
@@ -114,14 +113,14 @@ def test_forces_in_friction_pyramid_and_zero_in_swing(case):
     assert (np.abs(f[..., 0]) <= mu * f[..., 2] + 1e-3).all() and (np.abs(f[..., 1]) <= mu * f[..., 2] + 1e-3).all()
     np.testing.assert_array_equal(f[~contact], 0.0)
     assert f[contact][:, 2].max() > 10.0  # the stance feet do push
-    assert float(sol.kkt) < 1e-3 * float(jnp.abs(M.linear_term(prob)).max())
+    assert float(sol.kkt) < 1e-3 * float(jnp.abs(mpc.linear_term(prob)).max())
 
 
 def test_structured_hessian_matches_dense_qp():
     # the implicit mat-vec equals the explicit Hessian, and the solution is the dense QP's optimum
     ph = np.asarray(foot_phases(jnp.float32(0.3), jnp.asarray(GAITS[4])))
     prob, sol = _solve(_input(ph < DURATION, ph, cmd=(0.75, 0.0, 0.3)))
-    H, g = M.dense_hessian(prob)
+    H, g = mpc.dense_hessian(prob)
     H = np.asarray(H, np.float64)
     np.testing.assert_allclose(H, H.T, atol=1e-6 * np.abs(H).max())
     assert np.linalg.eigvalsh(H).min() > 0  # the regulariser makes it strictly convex

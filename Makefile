@@ -6,7 +6,7 @@ STAMP := .venv/.installed
 # SEEDS=5 trains (and evaluates) five training seeds in one compiled program
 RUN_OPTS := $(if $(N_TASKS),--n-tasks $(N_TASKS)) $(if $(SEEDS),--seeds $(SEEDS))
 
-.PHONY: venv dataset train train-nll eval all smoke test test-slow test-dist bench report sweep clean
+.PHONY: venv dataset train train-nll baselines paper eval all smoke test test-slow test-dist bench report sweep clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv .venv
@@ -30,6 +30,16 @@ eval: $(STAMP)
 
 all: $(STAMP)
 	$(PY) -m experiments.run all --system $(SYSTEM) $(RUN_OPTS)
+
+# Reptile and F-PACOH for every training seed; `make eval` then adds their rows
+baselines: $(STAMP)
+	$(PY) -m experiments.run train-baselines --system $(SYSTEM) $(RUN_OPTS)
+
+# the paper's comparison (supp. Tables 10-11) on PAPER_SYSTEMS, resumable, then docs/results.md
+PAPER_SYSTEMS ?= branin hartmann racecar quadrotor quadruped
+paper: $(STAMP)
+	for s in $(PAPER_SYSTEMS); do $(PY) -m experiments.run paper --system $$s $(RUN_OPTS) || exit 1; done
+	$(PY) -m experiments.results_doc
 
 # SWEEP="--param friction_limit=200:500:32" sweeps parameters with the trained model (python -m experiments.sweep -h)
 sweep: $(STAMP)

@@ -45,6 +45,9 @@ class ExperimentConfig:
     embed_param: int = 0  # which parameter colours the weight embedding (supp. Fig. 6)
     extras: tuple[str, ...] = ()  # extra experiments run by the eval stage (e.g. "mass_drop")
     smoke_system_options: tuple = ()  # system options for the --smoke run (e.g. a faster backend)
+    # baselines: (field, value) overrides of ReptileConfig.for_system / FPACOHConfig.for_system
+    reptile: tuple = ()
+    fpacoh: tuple = ()
 
     def model_sizes(self) -> dict:
         return dict(hidden=self.hidden, n_bases=self.n_bases, encoder_hidden=self.encoder_hidden,
@@ -155,13 +158,35 @@ CONFIGS = {
 
 # A tiny version of each config for the tests and the quick demo.
 SMOKE = dict(n_tasks=64, points_per_task=32, chunk_tasks=32, n_test=4, seeds=(0, 1), n_trials=6, last_k=3,
-             train=TrainConfig(phase1_epochs=4, phase2_epochs=4, checkpoint_every=2))
+             train=TrainConfig(phase1_epochs=4, phase2_epochs=4, checkpoint_every=2),
+             reptile=(("meta_epochs", 2), ("inner_steps", 2)), fpacoh=(("n_steps", 20),))
 
 
-def get_config(system: str, smoke: bool = False) -> ExperimentConfig:
+# The paper's evaluation protocol (supp. Tables 10-11, Fig. 1): 100 trials on Branin and 40 on
+# Hartmann with uniform search candidates only (the authors' benchmark runners), the in-distribution
+# test sets on the robots, and five training seeds on the benchmarks, three on the robots.
+PAPER_TRIALS = {"branin": 100, "hartmann": 40}
+PROTOCOLS = ("default", "paper")
+
+
+def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
+    """``cfg`` under the paper's protocol; the beta schedule keeps its end points over the new trial count."""
+    if cfg.system in PAPER_TRIALS:
+        n, s = PAPER_TRIALS[cfg.system], cfg.search
+        beta_last = s.beta0 + s.beta_step * (cfg.n_trials - 1)
+        search = dataclasses.replace(s, n_previous=0, n_jitter=0, beta_step=(beta_last - s.beta0) / (n - 1))
+        return cfg.scaled(n_trials=n, search=search, train_seeds=tuple(range(5)))
+    return cfg.scaled(test_set="in_distribution", train_seeds=tuple(range(3)))
+
+
+def get_config(system: str, smoke: bool = False, protocol: str = "default") -> ExperimentConfig:
     if system not in CONFIGS:
         raise ValueError(f"no experiment config for system {system!r}; choose one of {sorted(CONFIGS)}")
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     cfg = CONFIGS[system]
+    if protocol == "paper":
+        cfg = paper_protocol(cfg)
     if not smoke:
         return cfg
     opts = cfg.smoke_system_options or cfg.system_options

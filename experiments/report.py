@@ -46,6 +46,13 @@ def spread(values_per_seed: list[np.ndarray]) -> str:
     return f"{means.mean():.3g} ± {means.std():.3g}" if len(means) > 1 else "-"
 
 
+def per_vector_spread(values_per_seed: list[np.ndarray]) -> float:
+    """The paper's spread convention: for each test vector, the variance across all its runs (run
+    seeds x training seeds), averaged over the test vectors; its square root.  Each item (R, S)."""
+    v = np.concatenate([np.asarray(x) for x in values_per_seed], axis=1)  # (R, K*S)
+    return float(np.sqrt(np.mean(np.var(v, axis=1))))
+
+
 def benchmark_rows(system: str, results: dict, last_k: int) -> list[dict]:
     """Table-10 rows: raw f averaged over the last ``last_k`` trials; mean ± std over all runs x seeds x
     training seeds, and the spread between training seeds.  ``results``: name -> list of Episodes."""
@@ -62,6 +69,7 @@ def benchmark_rows(system: str, results: dict, last_k: int) -> list[dict]:
             "method": name,
             f"ours: last-{last_k} value{unit}": f"{final.mean():.3g} ± {final.std():.3g}",
             "between training seeds": spread(finals),
+            "per-vector std (paper's ±)": f"{per_vector_spread(finals):.3g}",
             f"paper{unit}": paper.get(name, "-"),
             "best found (mean)": f"{best.mean():.3g}",
             "runs": int(final.size),

@@ -1,7 +1,7 @@
-"""The pipeline: ``python -m experiments.run {dataset,train,train-nll,eval,all,normaliser,sweep} --system NAME``.
+"""The pipeline: ``python -m experiments.run {dataset,train,train-nll,train-baselines,eval,all,normaliser,sweep} --system NAME``.
 
 Everything goes under ``<results>/<system>/``: ``dataset/`` (resumable chunks + dataset.npz),
-``train/`` (orbax training checkpoints, resumable), ``models/seed_<k>/{model,model_phase1}`` (one
+``train/`` (orbax training checkpoints, resumable), ``models/seed_<k>/{model,model_phase1,reptile,fpacoh}`` (one
 trained model per training seed; ``model_nll`` for the ALPaCA-loss variant), ``eval/<method>/``
 (one file per finished method and training seed, so an interrupted evaluation resumes),
 ``table.md``/``table.csv``, ``search.md``/``search.csv`` and the PNG figures.
@@ -25,8 +25,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from experiments import extras, report
-from experiments.configs import ExperimentConfig, get_config
+from experiments import baselines, extras, report
+from experiments.configs import PROTOCOLS, ExperimentConfig, get_config
 from occam_jax import adapters, checkpoint, dataset
 from occam_jax.baselines.lkgp import lk_gp
 from occam_jax.evaluate import Episode, evaluate
@@ -141,6 +141,8 @@ def methods(cfg: ExperimentConfig, root: Path, system) -> dict[str, Method]:
         "OCCAM + refine": learned(adapters.occam, search=refine_search(cfg)),
         "LK-GP": learned(lk_gp_adapter, "model_phase1", options={}, n_trials=cfg.n_trials),
     }
+    for row, (ads, fps) in baselines.load_adapters(cfg, root, system, model_dir).items():
+        out[row] = Method(tuple(ads), system, tuple(fingerprint(fp, row, cfg.search, cfg.n_trials) for fp in fps))
     if (model_dir(root, cfg.train_seeds[0], "model_nll") / "model.json").exists():
         out["OCCAM (NLL loss)"] = learned(adapters.occam, "model_nll")
     if system.is_robot:  # the fixed-gain baselines: nominal gains, on the system and on its controller variants
@@ -155,7 +157,8 @@ def lk_gp_adapter(phase1_model, search, n_trials: int):
 
 
 def method_names(cfg: ExperimentConfig, system) -> list[str]:
-    names = ["OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM + refine", "OCCAM (NLL loss)", "LK-GP"]
+    names = ["OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM + refine", "OCCAM (NLL loss)", "LK-GP",
+             *(b.row for b in baselines.baselines(cfg, system).values())]
     if system.is_robot:
         names += ["Nominal", *system.baseline_variants()]
     return names
@@ -273,7 +276,8 @@ def write_robot_reports(cfg: ExperimentConfig, root: Path, system, results: dict
 
 
 def write_reports(cfg: ExperimentConfig, root: Path, system, results: dict, title: str) -> None:
-    main = {m: results[m] for m in ("LK-GP", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM") if m in results}
+    main = {m: results[m] for m in ("Reptile", "F-PACOH", "LK-GP", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM")
+            if m in results}
     md = report.write_table(report.benchmark_rows(system.name, main, cfg.last_k), root / "table",
                             f"{title} (supp. Table 10 rows)")
     search_rows = report.benchmark_rows(system.name, {m: results[m] for m in ("OCCAM", "OCCAM + refine")
@@ -308,8 +312,10 @@ STAGES = {
     "dataset": "generate (or resume) the meta-training dataset",
     "train": "meta-train OCCAM for every training seed in one program (resumable)",
     "train-nll": "meta-train the ALPaCA-NLL phase-2 variant",
+    "train-baselines": "meta-train Reptile (and F-PACOH on gain-only systems) for every training seed",
     "eval": "evaluate every method on the config's test set; tables and figures",
     "all": "dataset, train and eval",
+    "paper": "the paper's comparison: dataset, train, train-baselines and eval under --protocol paper",
     "normaliser": "regenerate the system's fixed reporting normaliser (sims/normalisers.json)",
 }
 
@@ -329,6 +335,9 @@ def parser() -> argparse.ArgumentParser:
         p.add_argument("--n-tasks", type=int, default=None,
                        help="dataset size in tasks instead of the config's; results go to <results>/<system>_<N>tasks/")
         p.add_argument("--seeds", type=int, default=None, help="number of training seeds (default: the config's)")
+        p.add_argument("--protocol", default="default", choices=PROTOCOLS,
+                       help="'paper': the paper's trial counts, search candidates, test sets and seed counts "
+                            "(results go to <results>/<system>_paper/)")
         if stage in ("eval", "all"):
             p.add_argument("--only", default=None, help="comma-separated method names to evaluate (default: all)")
             p.add_argument("--test-set", default=None, help="evaluation set by name (default: the config's, 'ood')")
@@ -345,7 +354,9 @@ def main(argv=None) -> int:
 
         return sweep.run(args)
     try:
-        cfg = get_config(args.system, smoke=args.smoke)
+        if args.stage == "paper":
+            args.protocol = "paper"
+        cfg = get_config(args.system, smoke=args.smoke, protocol=args.protocol)
         if args.n_tasks is not None:
             if args.n_tasks < 20:
                 raise ValueError(f"--n-tasks must be >= 20 (training holds out 5% of the tasks), got {args.n_tasks}")
@@ -362,23 +373,30 @@ def main(argv=None) -> int:
     if args.stage == "normaliser":
         stage_normaliser(cfg)
         return 0
-    root = Path(args.results) / (args.system if args.n_tasks is None else f"{args.system}_{args.n_tasks}tasks")
+    folder = args.system if args.n_tasks is None else f"{args.system}_{args.n_tasks}tasks"
+    root = Path(args.results) / (folder if args.protocol == "default" else f"{folder}_{args.protocol}")
     if args.fresh and root.exists():
         shutil.rmtree(root)
     root.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
-    stages = ["dataset", "train", "eval"] if args.stage == "all" else [args.stage]
+    stages = {"all": ["dataset", "train", "eval"], "paper": ["dataset", "train", "train-baselines", "eval"]}.get(
+        args.stage, [args.stage])
     only = args.only.split(",") if getattr(args, "only", None) else None
     try:
         for stage in stages:
+            t0 = time.time()
             if stage == "dataset":
                 stage_dataset(cfg, root, progress)
             elif stage == "train":
                 stage_train(cfg, root, progress)
             elif stage == "train-nll":
                 stage_train(cfg, root, progress, phase2_loss="nll")
+            elif stage == "train-baselines":
+                baselines.stage_train_baselines(cfg, root, system_of(cfg), model_dir)
             else:
                 stage_eval(cfg, root, progress, only=only)
+            if len(stages) > 1:
+                print(f"[{stage}] stage done in {time.time() - t0:.0f} s")
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         print(f"hint: results folder {root}; `python -m experiments.run all --system {args.system} --results "

@@ -183,3 +183,61 @@ def load_model(path, fingerprint: str | None = None) -> OccamModel:
     except Exception as err:
         raise ValueError(f"model checkpoint {path} is corrupt or incomplete: {_short(err)}") from None
     return jax.tree.map(jnp.asarray, _from_tree(template, tree))
+
+
+# ---------------------------------------------------------------------------------------
+# Any other trained pytree (the baselines' models): arrays through orbax, the rest rebuilt
+_TREE_FORMAT = "occam-jax-tree/1"
+
+
+def save_tree(path, tree, extra: dict | None = None, fingerprint: str | None = None) -> Path:
+    """Write the arrays of pytree ``tree`` (e.g. a Reptile or F-PACOH model) to the folder ``path``.
+
+    Static fields (configs) are not stored: :func:`load_tree` takes a template of the same
+    structure, e.g. ``jax.eval_shape`` of the training program that made ``tree``.
+    """
+    path = Path(path).absolute()
+    path.mkdir(parents=True, exist_ok=True)
+    with ocp.StandardCheckpointer() as ckptr:
+        ckptr.save(path / "arrays", _to_tree(tree), force=True)
+    info = dict(format=_TREE_FORMAT, type=type(tree).__name__, fingerprint=fingerprint, extra=extra or {})
+    (path / "tree.json").write_text(json.dumps(info, indent=1))
+    return path
+
+
+def tree_info(path) -> dict:
+    """The ``tree.json`` of a folder written by :func:`save_tree`."""
+    path = Path(path).absolute()
+    meta = path / "tree.json"
+    if not meta.exists():
+        raise FileNotFoundError(f"no saved model at {path} (missing tree.json)")
+    try:
+        info = json.loads(meta.read_text())
+        if not isinstance(info, dict) or info.get("format") != _TREE_FORMAT:
+            raise ValueError(f"unknown format {info.get('format') if isinstance(info, dict) else info!r}")
+    except ValueError as err:
+        raise ValueError(f"{path} has a corrupt tree.json: {err}") from None
+    info.setdefault("fingerprint", None)
+    return info
+
+
+def load_tree(path, template, fingerprint: str | None = None):
+    """The pytree saved at ``path``, with ``template``'s structure and static fields.
+
+    ``template``'s leaves may be arrays or ``jax.ShapeDtypeStruct``; a stored array of another
+    shape, a missing or corrupt folder, or (with ``fingerprint`` given) another fingerprint
+    raise a clear error.
+    """
+    path = Path(path).absolute()
+    info = tree_info(path)
+    if fingerprint is not None:
+        check_fingerprint(path, info["fingerprint"], fingerprint, "a model")
+    template = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), template)
+    if type(template).__name__ != info["type"]:
+        raise ValueError(f"{path} holds a {info['type']}, expected a {type(template).__name__}")
+    try:
+        with ocp.StandardCheckpointer() as ckptr:
+            tree = ckptr.restore(path / "arrays", _to_tree(template))
+    except Exception as err:
+        raise ValueError(f"{path} is corrupt or incomplete: {_short(err)}") from None
+    return jax.tree.map(jnp.asarray, _from_tree(template, tree))

@@ -137,3 +137,39 @@ def test_missing_and_corrupt_models_raise_clear_errors(tmp_path):
 def test_loaded_model_holds_jax_arrays(tmp_path):
     path = checkpoint.save_model(tmp_path / "m", _model(4))
     assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(checkpoint.load_model(path)))
+
+
+def test_baseline_models_round_trip_through_their_templates(tmp_path):
+    """Reptile and F-PACOH models (static configs, arrays through orbax) come back exactly, rebuilt
+    from a shape-only template; a stale fingerprint, a missing folder and a corrupt file are refused."""
+    from experiments.baselines import baselines, template
+    from experiments.configs import get_config
+    from sims import get_system
+
+    system = get_system("branin")
+    found = baselines(get_config("branin", smoke=True), system)
+    assert set(found) == {"reptile", "fpacoh"}
+    for name, b in found.items():
+        model = _random_like(template(b, system), seed=3)
+        checkpoint.save_tree(tmp_path / name, model, fingerprint="fp-1")
+        back = checkpoint.load_tree(tmp_path / name, template(b, system), fingerprint="fp-1")
+        assert type(back) is type(model)
+        for a, c in zip(jax.tree.leaves(model), jax.tree.leaves(back)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+        with pytest.raises(checkpoint.StaleOutputError, match="--fresh"):
+            checkpoint.load_tree(tmp_path / name, template(b, system), fingerprint="fp-2")
+    with pytest.raises(FileNotFoundError, match="tree.json"):
+        checkpoint.load_tree(tmp_path / "nothing", template(found["reptile"], system))
+    (tmp_path / "reptile" / "tree.json").write_text("{not json")
+    with pytest.raises(ValueError, match="corrupt"):
+        checkpoint.load_tree(tmp_path / "reptile", template(found["reptile"], system))
+    with pytest.raises(ValueError, match="holds a"):  # an F-PACOH folder read as a Reptile model
+        checkpoint.load_tree(tmp_path / "fpacoh", template(found["reptile"], system))
+
+
+def test_robots_get_reptile_but_not_f_pacoh():
+    from experiments.baselines import baselines
+    from experiments.configs import get_config
+    from sims import get_system
+
+    assert set(baselines(get_config("racecar"), get_system("racecar"))) == {"reptile"}

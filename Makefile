@@ -2,6 +2,8 @@
 SYSTEM ?= branin
 PY := .venv/bin/python
 STAMP := .venv/.installed
+# one BLAS thread: the many tiny LAPACK calls (GP solves, Cholesky) slow down 100x with thread contention
+export OPENBLAS_NUM_THREADS ?= 1
 # N_TASKS=1500 runs a dataset size other than the config's (results/<system>_<N>tasks/)
 # SEEDS=5 trains (and evaluates) five training seeds in one compiled program
 RUN_OPTS := $(if $(N_TASKS),--n-tasks $(N_TASKS)) $(if $(SEEDS),--seeds $(SEEDS))

@@ -7,11 +7,24 @@ the test-set numbers beside them for transparency.  Writes results/<system>/sens
 
     python -m experiments.sensitivity --system branin
     python -m experiments.sensitivity --system racecar --schedules=-1:-3:0,-1:-3:5   # b0:b_last[:w_s]
+
+Safe mode (robots, ``--safe``): a grid over the chance constraint (``min_survival``,
+``survival_kappa``), the safe set (``trust_radius``), the survival weight and the warm start, on
+validation vehicles drawn from the training box that complete the nominal initial segment with the
+nominal gains.  The chosen setting is the one with the highest validation final reward among those
+whose validation crash rate is at most Nominal's + 2 percentage points (the lowest crash rate if
+none is).  Writes results/<system>/safe_validation.{md,csv}.  ``--safe-test`` then evaluates the
+config's search (the chosen safe mode), the paper's method (``SearchConfig.paper()``) and Nominal
+on the test set and on further draws (``--test-seeds``); writes safe_test.{md,csv}.
+
+    python -m experiments.sensitivity --system racecar --safe
+    python -m experiments.sensitivity --system racecar --safe-test --test-seeds 1234,1235
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import time
 from pathlib import Path
 
 import jax
@@ -31,6 +44,115 @@ ROBOT_SCHEDULES = ((-0.5, -0.5, 0.0), (-0.5, -0.5, 3.0), (-0.5, -0.5, 10.0), (0.
                    (-1.0, -3.0, 10.0), (-1.0, -3.0, 20.0))
 
 
+# Safe-mode grid: (label, overrides of the config's search with the safe mode off, warm start or None = the config's)
+SAFE_GRID = (
+    ("paper (safe mode off)", dict(), None),
+    ("chance 0.5", dict(min_survival=0.5), None),
+    ("chance 0.8", dict(min_survival=0.8), None),
+    ("chance 0.8, kappa 1", dict(min_survival=0.8, survival_kappa=1.0), None),
+    ("chance 0.95, kappa 1", dict(min_survival=0.95, survival_kappa=1.0), None),
+    ("trust 0.1", dict(trust_radius=0.1), None),
+    ("trust 0.2", dict(trust_radius=0.2), None),
+    ("trust 0.2 + chance 0.8", dict(trust_radius=0.2, min_survival=0.8), None),
+    ("trust 0.1 + chance 0.8, kappa 1", dict(trust_radius=0.1, min_survival=0.8, survival_kappa=1.0), None),
+    ("trust 0.2 + chance 0.8, w_s 10", dict(trust_radius=0.2, min_survival=0.8, survival_weight=10.0), None),
+    ("warm + trust 0.1", dict(trust_radius=0.1), True),
+    ("warm + trust 0.2 + chance 0.8", dict(trust_radius=0.2, min_survival=0.8), True),
+)
+
+
+def robot_stats(ep, last_k: int) -> dict:
+    """Final reward (crash = 0), crash %, survivors' final reward and fallback % over launched runs."""
+    launched = ep.launched.reshape(-1)
+    T = ep.reward.shape[-1]
+    r = report.trial_rewards(ep).reshape(-1, T)[launched][:, -last_k:].mean(-1)
+    crashed = ep.crashed.reshape(-1, T)[launched].any(-1)
+    surv = ep.reward.reshape(-1, T)[launched][~crashed][:, -last_k:].mean(-1)
+    alive = ep.alive.reshape(-1, T)[launched]
+    fb = ep.fallback.reshape(-1, T)[launched][alive]
+    return dict(reward=float(r.mean()), reward_std=float(r.std()), crash=float(100 * crashed.mean()),
+                survivors=float(surv.mean()) if surv.size else float("nan"),
+                fallback=float(100 * fb.mean()) if fb.size else 0.0, runs=int(launched.sum()))
+
+
+def _fmt(st: dict) -> dict:
+    return {"final reward (crash = 0)": f"{st['reward']:.3f} ± {st['reward_std']:.3f}", "crash %": f"{st['crash']:.1f}",
+            "runs without a crash": f"{st['survivors']:.3f}", "fallback % of trials": f"{st['fallback']:.1f}",
+            "runs": st["runs"]}
+
+
+def choose_safe(stats: list[dict], nominal: dict, margin: float = 2.0) -> int:
+    """Index of the highest final reward among settings with crash % <= Nominal's + ``margin``
+    (the lowest crash % when none is)."""
+    ok = [i for i, st in enumerate(stats) if st["crash"] <= nominal["crash"] + margin]
+    if ok:
+        return max(ok, key=lambda i: stats[i]["reward"])
+    return min(range(len(stats)), key=lambda i: (stats[i]["crash"], -stats[i]["reward"]))
+
+
+def validation_vehicles(system, cfg, seeds, n_val: int):
+    """Training-box vehicles (their own seed, never the test set) that complete the nominal initial
+    segment with the nominal gains under every evaluation seed: (params, tasks, Nominal's episode on them)."""
+    params = np.asarray(system.params.sample_train(jax.random.PRNGKey(999), (n_val,)))
+    tasks = jax.vmap(system.sample_task)(jax.random.split(jax.random.PRNGKey(998), n_val))
+    ep = evaluate(system, adapters.nominal(system), params, tasks, seeds, cfg.n_trials, progress=False)
+    keep = np.asarray(ep.launched).all(1)
+    sub = lambda x: np.asarray(x)[keep]  # noqa: E731
+    return params[keep], jax.tree.map(sub, tasks), jax.tree.map(sub, ep)
+
+
+def _adapter(model, system, search, warm: bool):
+    return adapters.occam(model, search, first_gains=adapters.nominal(system).gains_unit if warm else None)
+
+
+def safe_grid(cfg, system, model, root: Path, seeds, n_val: int) -> str:
+    params, tasks, nominal_ep = validation_vehicles(system, cfg, seeds, n_val)
+    print(f"[safe] {params.shape[0]} of {n_val} validation vehicles complete the nominal initial segment")
+    base = cfg.search.paper()
+    nominal = robot_stats(nominal_ep, cfg.last_k)
+    rows, stats = [], []
+    for label, over, warm in SAFE_GRID:
+        search = dataclasses.replace(base, **over)
+        warm = cfg.warm_start if warm is None else warm
+        t0 = time.time()
+        st = robot_stats(evaluate(system, _adapter(model, system, search, warm), params, tasks, seeds, cfg.n_trials,
+                                  progress=False), cfg.last_k)
+        stats.append(st)
+        rows.append(dict(setting=label, min_survival=search.min_survival, survival_kappa=search.survival_kappa,
+                         trust_radius=search.trust_radius, survival_weight=search.survival_weight,
+                         warm_start=warm, **_fmt(st)))
+        print(f"[safe] {label}: {_fmt(st)} ({time.time() - t0:.0f} s)", flush=True)
+    best = choose_safe(stats, nominal)
+    rows.append(dict(setting="Nominal", min_survival="-", survival_kappa="-", trust_radius="-", survival_weight="-",
+                     warm_start="-", **_fmt(nominal)))
+    for i, r in enumerate(rows):
+        r["chosen"] = "<-" if i == best else ""
+    md = report.write_table(rows, root / "safe_validation",
+                            f"{system.name}: safe mode on {params.shape[0]} validation vehicles (training box, "
+                            f"complete the nominal initial segment) x {len(seeds)} seeds; chosen: highest final "
+                            f"reward with crash % <= Nominal's + 2")
+    print(md)
+    return md
+
+
+def safe_test(cfg, system, model, root: Path, test_seeds, seeds) -> str:
+    rows = []
+    for ts in test_seeds:
+        params, tasks = system.test_set(cfg.test_set, jax.random.PRNGKey(ts), cfg.n_test)
+        for name, ad in (("OCCAM (safe mode)", _adapter(model, system, cfg.search, cfg.warm_start)),
+                         ("OCCAM (paper)", _adapter(model, system, cfg.search.paper(), cfg.warm_start)),
+                         ("Nominal", adapters.nominal(system))):
+            t0 = time.time()
+            st = robot_stats(evaluate(system, ad, params, tasks, seeds, cfg.n_trials, progress=False), cfg.last_k)
+            rows.append(dict(test_seed=ts, method=name, **_fmt(st)))
+            print(f"[safe-test] {ts} {name}: {_fmt(st)} ({time.time() - t0:.0f} s)", flush=True)
+    md = report.write_table(rows, root / "safe_test",
+                            f"{system.name}: {cfg.test_set} test set (test seeds {list(test_seeds)}), "
+                            f"{len(seeds)} seeds; safe mode = {cfg.search}, warm start {cfg.warm_start}")
+    print(md)
+    return md
+
+
 def robot_score(ep, last_k: int) -> tuple[str, float]:
     """("mean ± std (crash %)", mean) of the final reward over launched runs, crashes counted as 0."""
     r = report.trial_rewards(ep)[ep.launched][:, -last_k:].mean(-1)
@@ -47,13 +169,35 @@ def main(argv=None) -> int:
                     help="'b0:b1[:w_s],...' instead of the default grid (w_s: survival weight, default the config's)")
     ap.add_argument("--warm-start", action="store_true", help="trial 0 runs the nominal gains (ExperimentConfig.warm_start)")
     ap.add_argument("--validation-only", action="store_true", help="skip the test-set columns (faster)")
+    ap.add_argument("--safe", action="store_true", help="the safe-mode validation grid (robots)")
+    ap.add_argument("--safe-test", action="store_true",
+                    help="the config's safe mode vs the paper's method vs Nominal on the test set(s)")
+    ap.add_argument("--test-seeds", default=None, help="comma-separated test-set seeds (default: the config's)")
+    ap.add_argument("--n-val", type=int, default=64, help="validation vehicles drawn (robots)")
+    ap.add_argument("--folder", default=None, help="results sub-folder (default: the system name)")
+    ap.add_argument("--system-option", action="append", default=[],
+                    help="KEY=VALUE system option on top of the config's (e.g. backend=analytic)")
     args = ap.parse_args(argv)
     cfg = get_config(args.system)
     if args.warm_start:
         cfg = cfg.scaled(warm_start=True)
-    root = Path(args.results) / args.system
+    if args.system_option:
+        opts = dict(cfg.system_options)
+        for item in args.system_option:
+            k, v = item.split("=", 1)
+            opts[k] = type(opts[k])(v) if k in opts else v
+        cfg = cfg.scaled(system_options=tuple(opts.items()))
+    root = Path(args.results) / (args.folder or args.system)
     system = system_of(cfg)
     model = checkpoint.load_model(model_dir(root, cfg.train_seeds[0]))
+    if args.safe or args.safe_test:
+        seeds = list(range(100, 100 + args.seeds))
+        if args.safe:
+            safe_grid(cfg, system, model, root, seeds, args.n_val)
+        if args.safe_test:
+            test_seeds = [int(v) for v in args.test_seeds.split(",")] if args.test_seeds else [cfg.test_seed]
+            safe_test(cfg, system, model, root, test_seeds, list(cfg.seeds))
+        return 0
     robot = system.is_robot
     n_val = 64 if robot else cfg.n_test  # robots: one task per vector, so more vectors
     val_params = np.asarray(system.params.sample_train(jax.random.PRNGKey(999), (n_val,)))

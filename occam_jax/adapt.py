@@ -10,6 +10,13 @@ works under ``jax.vmap`` (batch ``state``, ``observation`` and ``key``; share ``
 inside ``jax.lax.scan``; the beta schedule and survival settings of ``config.search`` are traced,
 so changing them does not recompile.
 
+Safe mode (robots).  ``AdaptConfig(search=SearchConfig(min_survival=..., survival_kappa=...,
+trust_radius=...))`` turns on the chance constraint on the predicted survival probability and the
+safe set around gains that already ran without a crash (``occam_jax.search``); the robots'
+validated settings are the ``search`` of ``experiments/configs.py``, and ``search.paper()`` is the
+paper's method.  ``info`` reports ``safe_mode``, the predicted survival of the chosen gains and
+whether the fallback to the safest known gains was used.
+
 Bad input.  Called eagerly on concrete values it raises ``ValueError`` naming the problem (wrong
 shapes, a batch passed without ``vmap``, Python lists, NaN/inf metrics, gains, history or task,
 gains outside the bounds).  Under tracing it cannot raise; instead such an observation skips the
@@ -91,6 +98,7 @@ def _adapt(adapter: OccamAdapter, state: OccamState, observation: Observation, k
         predicted_std=info.std_reward,
         predicted_survival=info.p_survive,
         fallback=info.fallback,
+        safe_mode=(adapter.hyper.min_survival > 0) | (adapter.hyper.trust_radius < 1),
         score=info.score,
         beta=info.beta,
         gains_unit=new_unit,
@@ -117,7 +125,7 @@ def adapt_gains(model: OccamModel, state: OccamState, observation: Observation, 
     """Learn from ``observation`` and choose the next gains.
 
     Returns ``(gains (G,), new_state, info)``; ``info`` holds the predicted reward, its std, the
-    predicted survival probability, whether the safe-mode fallback was used, the acquisition
+    predicted survival probability, ``safe_mode``, whether the safe-mode fallback was used, the acquisition
     score, the uncertainty weight, ``updated`` (whether the belief moved) and ``context_ok``.
     """
     observation = _as_arrays(observation)

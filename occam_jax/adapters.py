@@ -120,7 +120,7 @@ class OccamAdapter:
             anchors = jnp.concatenate([anchors, jnp.asarray(self.first_gains, anchors.dtype)[None]])
             anchor_ok = jnp.concatenate([anchor_ok, jnp.ones((1,), bool)])
         gains, info = search(self.model, state.belief, task, latent, state.previous, state.previous_valid, beta,
-                             key, self.search, self.hyper, anchors, anchor_ok)
+                             key, self.search, self.hyper, anchors, anchor_ok, state.previous_safe)
         if self.first_gains is not None:
             first = state.trial == 0
             g0 = jnp.asarray(self.first_gains, gains.dtype)

@@ -8,8 +8,10 @@ deviation std_s in the training data) at ``survival_weight`` reward units.
 
 Safe mode (``min_survival > 0``, robots): a chance constraint.  Only candidates whose
 predicted survival probability, lower-bounded by ``survival_kappa`` posterior standard
-deviations, is at least ``min_survival`` are eligible; when none is, the candidate with the
-highest lower bound is chosen (``fallback`` in the info).
+deviations, is at least ``min_survival`` are eligible; when none is, the search falls back to
+the safest *known* gains: of the previous gains that ran without a crash, the one with the highest
+lower bound (``fallback`` in the info); with no such gains yet, the candidate with the highest lower
+bound.  :meth:`SearchConfig.paper` is the same search with the safe mode off (the paper's method).
 
 Safe set (``trust_radius < 1``): the uniform candidates are drawn inside L-inf balls of that
 radius around gains already run without a crash (and the warm-start gains), so the explored set
@@ -65,6 +67,15 @@ class SearchConfig:
             raise ValueError(f"trust_radius must lie in (0, 1], got {self.trust_radius}")
 
     @property
+    def safe_mode(self) -> bool:
+        """Whether the chance constraint or the safe set is on."""
+        return self.min_survival > 0.0 or self.trust_radius < 1.0
+
+    def paper(self) -> "SearchConfig":
+        """The same search with the safe mode off: the paper's method (chance constraint and safe set off)."""
+        return dataclasses.replace(self, min_survival=0.0, survival_kappa=0.0, trust_radius=1.0)
+
+    @property
     def n_candidates(self) -> int:
         return self.n_samples + self.n_previous * (1 + self.n_jitter)
 
@@ -102,9 +113,6 @@ class AdaptInfo(NamedTuple):
     p_survive: jax.Array  # () predicted survival probability of the chosen gains (1 without a survival metric)
     fallback: jax.Array  # () bool: no candidate met the chance constraint
     weights: Any = None  # (B,) belief mean before the trial, for adapters that keep one
-
-
-SearchInfo = AdaptInfo  # transitional name, removed once every adapter imports AdaptInfo
 
 
 def check_survival(model: OccamModel, cfg: SearchConfig) -> None:
@@ -207,30 +215,39 @@ def refine(model, belief, task, latent, beta, starts, cfg: SearchConfig, hyper: 
     return out
 
 
-def select(score, valid, p_low, min_survival):
+def select(score, valid, p_low, min_survival, known_safe=None):
     """Index of the best eligible candidate and whether the fallback was used.
 
-    Eligible: ``valid`` and ``p_low >= min_survival``.  When no candidate is eligible, the valid
-    candidate with the highest ``p_low`` (the safest) is chosen instead.
+    Eligible: ``valid`` and ``p_low >= min_survival``.  When no candidate is eligible, the fallback
+    is the safest known gains: of the ``known_safe`` candidates (gains that already ran without a
+    crash), the one with the highest ``p_low``; when there are none, the valid candidate with the
+    highest ``p_low``.
     """
     safe = valid & (p_low >= min_survival)
     fallback = ~jnp.any(safe)
     best = jnp.argmax(jnp.where(safe, score, -jnp.inf))
-    safest = jnp.argmax(jnp.where(valid, p_low, -jnp.inf))
+    pool = valid if known_safe is None else jnp.where(jnp.any(valid & known_safe), valid & known_safe, valid)
+    safest = jnp.argmax(jnp.where(pool, p_low, -jnp.inf))
     return jnp.where(fallback, safest, best), fallback
 
 
 def search(model: OccamModel, belief: Belief, task, latent, previous, previous_valid, beta, key,
-           cfg: SearchConfig, hyper: SearchHyper | None = None, safe_anchors=None, safe_ok=None):
+           cfg: SearchConfig, hyper: SearchHyper | None = None, safe_anchors=None, safe_ok=None,
+           previous_safe=None):
     """Best normalised gains (G,) for one encoded context; returns (gains, AdaptInfo).
 
-    ``safe_anchors`` (K, G) / ``safe_ok`` (K,): gains known to have run without a crash (the safe set's
-    centres, used when ``hyper.trust_radius < 1``).
+    ``safe_anchors`` (K', G) / ``safe_ok`` (K',): gains known to have run without a crash (the safe set's
+    centres, used when ``hyper.trust_radius < 1``).  ``previous_safe`` (K,): which of ``previous`` ran
+    without a crash (the chance constraint's fallback).
     """
     hyper = cfg.hyper() if hyper is None else hyper
     pts, valid = candidates(key, model.config.gain_dim, previous, previous_valid, cfg, safe_anchors, safe_ok,
                             hyper.trust_radius)
     score, mean, std, p_low, p = _score(model, belief, task, latent, beta, pts, hyper)
+    known = None
+    if previous_safe is not None:
+        known = jnp.zeros(pts.shape[0], bool).at[cfg.n_samples:cfg.n_samples + cfg.n_previous].set(
+            previous_safe & previous_valid)
     if cfg.refine_top_k > 0:
         _, top = jax.lax.top_k(jnp.where(valid, score, -jnp.inf), cfg.refine_top_k)
         refined = refine(model, belief, task, latent, beta, pts[top], cfg, hyper)
@@ -238,6 +255,8 @@ def search(model: OccamModel, belief: Belief, task, latent, previous, previous_v
         pts = jnp.concatenate([pts, refined])
         valid = jnp.concatenate([valid, jnp.ones(cfg.refine_top_k, bool)])
         score, mean, std, p_low, p = (jnp.concatenate(z) for z in zip((score, mean, std, p_low, p), extra))
-    best, fallback = select(score, valid, p_low, hyper.min_survival)
+        if known is not None:
+            known = jnp.concatenate([known, jnp.zeros(cfg.refine_top_k, bool)])
+    best, fallback = select(score, valid, p_low, hyper.min_survival, known)
     return pts[best], AdaptInfo(score[best], mean[best], std[best], jnp.asarray(beta, jnp.float32), p[best],
                                  fallback)

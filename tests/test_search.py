@@ -1,4 +1,6 @@
 """The search objective: reward moments against the closed form, and the survival term."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -154,3 +156,85 @@ def test_the_safe_set_grows_only_from_gains_that_ran_without_a_crash():
                 safe.append(gi)
             else:
                 break  # the run crashed: nothing after it is observed
+
+
+class KnownSurvival:
+    """A toy model with known predictions: reward y0 = g0 and survival probability y1 = 1 - g0, exactly
+    (two bases, one per metric, weights 1 with zero covariance unless a belief says otherwise)."""
+
+    def __init__(self):
+        from types import SimpleNamespace
+
+        self.config = SimpleNamespace(gain_dim=2, n_metrics=2, cost_weights=(1.0, 0.0), survival_metric=1)
+        self.scalers = SimpleNamespace(metric_mean=jnp.zeros(2), metric_std=jnp.ones(2))
+
+    def phi_unit(self, g, task, latent):
+        phi = jnp.zeros(g.shape[:1] + (2, 2))
+        return phi.at[:, 0, 0].set(g[:, 0]).at[:, 1, 1].set(1.0 - g[:, 0])
+
+
+_KNOWN = KnownSurvival()
+_SIZES = SearchConfig(n_samples=128, n_previous=32, n_jitter=0)  # one compiled search for every setting below
+
+
+@jax.jit
+def _jit_known_search(hyper, previous, previous_valid, previous_safe, key, belief, anchors, anchor_ok):
+    return search(_KNOWN, belief, jnp.zeros(0), jnp.zeros(0), previous, previous_valid, 0.0, key, _SIZES, hyper,
+                  safe_anchors=anchors, safe_ok=anchor_ok, previous_safe=previous_safe)
+
+
+def _known_search(key, previous_safe, belief=None, trust_radius=1.0, **hyper):
+    """Search the toy model with gains [0.6, 0.5] and [0.2, 0.5] run before (``previous_safe``: which survived)."""
+    prev = jnp.zeros((32, 2)).at[:2].set(jnp.asarray([[0.6, 0.5], [0.2, 0.5]]))
+    valid = jnp.arange(32) < 2
+    safe = valid & jnp.zeros(32, bool).at[:2].set(jnp.asarray(previous_safe))
+    belief = Belief(jnp.ones(2), jnp.zeros((2, 2))) if belief is None else belief
+    h = dataclasses.replace(_SIZES, trust_radius=trust_radius, **hyper).hyper()
+    g, info = _jit_known_search(h, prev, valid, safe, key, belief, prev, safe)
+    pts, ok = candidates(key, 2, prev, valid, _SIZES, prev, safe, trust_radius)  # the same candidates
+    return g, info, np.asarray(pts)[np.asarray(ok)]
+
+
+def test_chance_constraint_on_known_survival_probabilities():
+    """P(survive) = 1 - g0 and reward = g0: the best eligible gains sit just inside g0 <= 1 - threshold;
+    with no eligible candidate the fallback is the safest gains that already ran without a crash."""
+    for k in range(2):
+        g, info, pts = _known_search(jax.random.PRNGKey(k), [True, False], min_survival=0.7)
+        eligible = pts[1.0 - pts[:, 0] >= 0.7]
+        assert 1.0 - g[0] >= 0.7 - 1e-6 and not bool(info.fallback)
+        np.testing.assert_allclose(g[0], eligible[:, 0].max(), atol=1e-6)  # the best of the eligible ones
+        np.testing.assert_allclose(info.p_survive, 1.0 - g[0], atol=1e-6)
+    # threshold 1: nobody qualifies; fall back to the known-safe gains (0.6), not the unproven safer 0.2
+    g, info, _ = _known_search(jax.random.PRNGKey(0), [True, False], min_survival=1.0)
+    np.testing.assert_allclose(g, [0.6, 0.5])
+    assert bool(info.fallback)
+    # nothing known safe yet: the candidate with the highest predicted survival
+    g, info, pts = _known_search(jax.random.PRNGKey(0), [False, False], min_survival=1.0)
+    np.testing.assert_allclose(g[0], pts[:, 0].min(), atol=1e-6)
+    # kappa: the lower bound (1 - g0)(1 - kappa * 0.2) must reach the threshold
+    g, _, _ = _known_search(jax.random.PRNGKey(0), [True, False], min_survival=0.7, survival_kappa=1.0,
+                            belief=Belief(jnp.ones(2), jnp.diag(jnp.asarray([0.0, 0.04]))))
+    assert (1.0 - g[0]) * 0.8 >= 0.7 - 1e-6 and (1.0 - g[0]) < 0.9
+
+
+def test_safe_set_expansion_never_leaves_the_known_safe_region():
+    """Known safe region g0 <= 0.5 (P(survive) = 1 - g0 >= 0.5), reward = g0 pulls towards its edge.
+    Starting from one safe gain, the trust region + chance constraint expand towards the edge and
+    never step outside it; every proposal lies within the radius of gains already run."""
+    hyper = dataclasses.replace(_SIZES, min_survival=0.5, trust_radius=0.1).hyper()
+    belief = Belief(jnp.ones(2), jnp.zeros((2, 2)))
+    run = [jnp.asarray([0.05, 0.5])]
+    for k in range(12):
+        prev = jnp.zeros((32, 2)).at[:len(run)].set(jnp.stack(run))
+        ok = jnp.arange(32) < len(run)  # every gain run so far survived (asserted below)
+        g, _ = _jit_known_search(hyper, prev, ok, ok, jax.random.PRNGKey(k), belief, prev, ok)
+        assert float(g[0]) <= 0.5 + 1e-6
+        assert min(float(jnp.abs(g - a).max()) for a in run) <= 0.1 + 1e-6  # inside the current safe set
+        run.append(g)
+    assert float(run[-1][0]) > 0.4  # it did expand, from 0.05 to near the edge
+
+
+def test_paper_is_the_search_with_the_safe_mode_off():
+    safe = SearchConfig(min_survival=0.8, survival_kappa=1.0, trust_radius=0.2, survival_weight=3.0, beta0=-0.5)
+    assert safe.safe_mode and not safe.paper().safe_mode
+    assert safe.paper() == SearchConfig(survival_weight=3.0, beta0=-0.5)

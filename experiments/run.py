@@ -27,7 +27,7 @@ import numpy as np
 
 from experiments import baselines, extras, report
 from experiments.configs import PROTOCOLS, ExperimentConfig, get_config
-from occam_jax import adapters, checkpoint, dataset
+from occam_jax import adapters, checkpoint, dataset, distributed
 from occam_jax.baselines.lkgp import lk_gp
 from occam_jax.evaluate import Episode, evaluate
 from occam_jax.model import ModelConfig
@@ -201,7 +201,8 @@ def evaluate_method(cfg: ExperimentConfig, root: Path, name: str, method: Method
             t0 = time.time()
             ep = evaluate(method.system, adapter, params, tasks, list(cfg.seeds), cfg.n_trials, progress=progress,
                           desc=f"{name} [{k + 1}/{len(method.adapters)}]")
-            save_episode(path, ep, fp)
+            if distributed.is_main():
+                save_episode(path, ep, fp)
             print(f"[eval] {name}, training seed {cfg.train_seeds[k]}: {params.shape[0]} x {len(cfg.seeds)} runs x "
                   f"{cfg.n_trials} trials, {time.time() - t0:.1f} s")
         eps.append(ep)
@@ -217,8 +218,9 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
     params, tasks = test_set(cfg, system)
     test_fp = fingerprint(system, cfg.test_set, cfg.test_seed, cfg.n_test, cfg.seeds, cfg.n_trials)
     (root / "eval").mkdir(parents=True, exist_ok=True)
-    (root / "eval" / "test_params.json").write_text(json.dumps(dict(names=system.params.names,
-                                                                    params=params.tolist())))
+    if distributed.is_main():
+        (root / "eval" / "test_params.json").write_text(json.dumps(dict(names=system.params.names,
+                                                                        params=params.tolist())))
     all_methods = methods(cfg, root, system)
     results = {}
     for name, method in all_methods.items():
@@ -226,6 +228,8 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
             continue
         results[name] = evaluate_method(cfg, root, name, method, params, tasks, test_fp, progress)
     title = f"{system.name}: {cfg.test_set} test set, {len(cfg.seeds)} seeds x {len(cfg.train_seeds)} training seeds"
+    if not distributed.is_main():  # every process evaluated its share; process 0 writes the reports
+        return results
     write_provenance(cfg, root)
     if system.is_robot:
         write_robot_reports(cfg, root, system, results, params, title)
@@ -338,7 +342,8 @@ def parser() -> argparse.ArgumentParser:
         p.add_argument("--protocol", default="default", choices=PROTOCOLS,
                        help="'paper': the paper's trial counts, search candidates, test sets and seed counts "
                             "(results go to <results>/<system>_paper/)")
-        if stage in ("eval", "all"):
+        distributed.add_arguments(p)
+        if stage in ("eval", "all", "paper"):
             p.add_argument("--only", default=None, help="comma-separated method names to evaluate (default: all)")
             p.add_argument("--test-set", default=None, help="evaluation set by name (default: the config's, 'ood')")
     from experiments import sweep
@@ -373,10 +378,20 @@ def main(argv=None) -> int:
     if args.stage == "normaliser":
         stage_normaliser(cfg)
         return 0
+    try:
+        multi = distributed.initialize_from_args(args)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if multi and args.stage not in ("dataset", "eval"):
+        print(f"error: `{args.stage}` runs in one process; only `dataset` and `eval` shard over several "
+              "(train with one process, then evaluate with many)", file=sys.stderr)
+        return 2
     folder = args.system if args.n_tasks is None else f"{args.system}_{args.n_tasks}tasks"
     root = Path(args.results) / (folder if args.protocol == "default" else f"{folder}_{args.protocol}")
-    if args.fresh and root.exists():
+    if args.fresh and root.exists() and distributed.is_main():
         shutil.rmtree(root)
+    distributed.barrier("experiments.run.fresh")
     root.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
     stages = {"all": ["dataset", "train", "eval"], "paper": ["dataset", "train", "train-baselines", "eval"]}.get(

@@ -174,7 +174,8 @@ def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
     if cfg.system in PAPER_TRIALS:
         n, s = PAPER_TRIALS[cfg.system], cfg.search
         beta_last = s.beta0 + s.beta_step * (cfg.n_trials - 1)
-        search = dataclasses.replace(s, n_previous=0, n_jitter=0, beta_step=(beta_last - s.beta0) / (n - 1))
+        # uniform candidates plus only the last chosen gains (no jittered copies of previous optima)
+        search = dataclasses.replace(s, n_previous=1, n_jitter=0, beta_step=(beta_last - s.beta0) / (n - 1))
         return cfg.scaled(n_trials=n, search=search, train_seeds=tuple(range(5)))
     return cfg.scaled(test_set="in_distribution", train_seeds=tuple(range(3)))
 

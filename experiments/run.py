@@ -26,7 +26,7 @@ import jax
 import numpy as np
 
 from experiments import baselines, extras, report
-from experiments.configs import PROTOCOLS, ExperimentConfig, get_config
+from experiments.configs import PAPER_ROWS, PROTOCOLS, ExperimentConfig, get_config
 from occam_jax import adapters, checkpoint, dataset, distributed
 from occam_jax.baselines.lkgp import lk_gp
 from occam_jax.evaluate import Episode, evaluate
@@ -397,6 +397,8 @@ def main(argv=None) -> int:
     stages = {"all": ["dataset", "train", "eval"], "paper": ["dataset", "train", "train-baselines", "eval"]}.get(
         args.stage, [args.stage])
     only = args.only.split(",") if getattr(args, "only", None) else None
+    if args.stage == "paper" and only is None:
+        only = list(PAPER_ROWS.get(args.system, ())) or None
     try:
         for stage in stages:
             t0 = time.time()

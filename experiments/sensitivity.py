@@ -75,6 +75,15 @@ def robot_stats(ep, last_k: int) -> dict:
                 fallback=float(100 * fb.mean()) if fb.size else 0.0, runs=int(launched.sum()))
 
 
+def survival_mismatches(system, ep) -> tuple[int, int]:
+    """(trials whose survival metric differs from 1 - crashed, trials checked), over the alive trials."""
+    k = system.survival_metric
+    alive = np.asarray(ep.alive)
+    s = np.asarray(ep.metrics)[..., k]
+    bad = alive & (s != 1.0 - np.asarray(ep.crashed, np.float32))
+    return int(bad.sum()), int(alive.sum())
+
+
 def _fmt(st: dict) -> dict:
     return {"final reward (crash = 0)": f"{st['reward']:.3f} ± {st['reward_std']:.3f}", "crash %": f"{st['crash']:.1f}",
             "runs without a crash": f"{st['survivors']:.3f}", "fallback % of trials": f"{st['fallback']:.1f}",
@@ -110,13 +119,15 @@ def safe_grid(cfg, system, model, root: Path, seeds, n_val: int) -> str:
     print(f"[safe] {params.shape[0]} of {n_val} validation vehicles complete the nominal initial segment")
     base = cfg.search.paper()
     nominal = robot_stats(nominal_ep, cfg.last_k)
+    checks = [survival_mismatches(system, nominal_ep)]
     rows, stats = [], []
     for label, over, warm in SAFE_GRID:
         search = dataclasses.replace(base, **over)
         warm = cfg.warm_start if warm is None else warm
         t0 = time.time()
-        st = robot_stats(evaluate(system, _adapter(model, system, search, warm), params, tasks, seeds, cfg.n_trials,
-                                  progress=False), cfg.last_k)
+        ep = evaluate(system, _adapter(model, system, search, warm), params, tasks, seeds, cfg.n_trials, progress=False)
+        st = robot_stats(ep, cfg.last_k)
+        checks.append(survival_mismatches(system, ep))
         stats.append(st)
         rows.append(dict(setting=label, min_survival=search.min_survival, survival_kappa=search.survival_kappa,
                          trust_radius=search.trust_radius, survival_weight=search.survival_weight,
@@ -127,6 +138,8 @@ def safe_grid(cfg, system, model, root: Path, seeds, n_val: int) -> str:
                      warm_start="-", **_fmt(nominal)))
     for i, r in enumerate(rows):
         r["chosen"] = "<-" if i == best else ""
+    bad, total = (sum(c[j] for c in checks) for j in (0, 1))
+    print(f"[safe] survival metric != 1 - crashed in {bad} of {total} alive trials")
     md = report.write_table(rows, root / "safe_validation",
                             f"{system.name}: safe mode on {params.shape[0]} validation vehicles (training box, "
                             f"complete the nominal initial segment) x {len(seeds)} seeds; chosen: highest final "

@@ -1,9 +1,10 @@
-"""Throughput benchmark: ``python -m sims.quadruped.bench [n_robots] [mpc|wls]``.
+"""Throughput benchmark: ``python -m sims.quadruped.bench [n_robots] [mpc|wls|compare]``.
 
 bench() vmaps ``run_segment`` over ``n_robots`` robots (random training theta, random behaviour
 from ``sample_gains``, random training commands), jits it, makes 2 warm-up calls and times
 ``repeats`` more.  The dataset estimate assumes ``n_points`` points of initial + measured
-segment (2 x segment_s simulated each).
+segment (2 x segment_s simulated each).  ``compare`` times both stance controllers in one
+process, back to back, and prints the ratio of their wall times per simulated second.
 """
 from __future__ import annotations
 
@@ -34,8 +35,22 @@ def bench(n_robots: int = 64, repeats: int = 1, n_points: int = 1500 * 64, seed:
     }
 
 
+def compare(n_robots: int = 64, repeats: int = 3) -> dict:
+    """bench() of the MPC and the WLS stance controllers, back to back; ratio = MPC / WLS wall time."""
+    out = {k: bench(n_robots, repeats=repeats, stance_controller=k) for k in ("wls", "mpc")}
+    out["wall_ratio_mpc_over_wls"] = out["mpc"]["wall_per_call_s"] / out["wls"]["wall_per_call_s"]
+    return out
+
+
 if __name__ == "__main__":
     a = sys.argv[1:]
-    opts = {"stance_controller": a[1]} if len(a) > 1 else {}
-    for key, v in bench(n_robots=int(a[0]) if a else 64, **opts).items():
-        print(f"{key}: {v}")
+    n = int(a[0]) if a else 64
+    if len(a) > 1 and a[1] == "compare":
+        res = compare(n)
+        for k in ("wls", "mpc"):
+            print(k, {key: round(v, 3) if isinstance(v, float) else v for key, v in res[k].items()})
+        print(f"wall ratio MPC / WLS: {res['wall_ratio_mpc_over_wls']:.2f}")
+    else:
+        opts = {"stance_controller": a[1]} if len(a) > 1 else {}
+        for key, v in bench(n_robots=n, **opts).items():
+            print(f"{key}: {v}")

@@ -73,10 +73,15 @@ def _input(stance, phase, cmd=(0.0, 0.0, 0.0), rp=(0.0, 0.0), omega=(0.0, 0.0, 0
                       h_des=f(0.30), offset=jnp.zeros(3))
 
 
-@functools.partial(jax.jit, static_argnames=("duration", "iters"))
-def _solve(inp, duration=DURATION, iters=3000, mu=0.5):
+@functools.partial(jax.jit, static_argnames=("iters",))
+def _solve_jit(inp, duration, mu, iters):
     prob = mpc.build_problem(inp, Tuning().mpc_weights(), go1.TOTAL_MASS, mpc.srb_inertia(), mu, duration=duration)
     return prob, mpc.solve(prob, iters=iters)
+
+
+def _solve(inp, duration=DURATION, iters=3000, mu=0.5):
+    # the same call signature for every case: one compile (duration and mu traced)
+    return _solve_jit(inp, jnp.float32(duration), jnp.float32(mu), iters)
 
 
 def test_standing_forces_carry_the_weight():
@@ -120,7 +125,7 @@ def test_structured_hessian_matches_dense_qp():
     # the implicit mat-vec equals the explicit Hessian, and the solution is the dense QP's optimum
     ph = np.asarray(foot_phases(jnp.float32(0.3), jnp.asarray(GAITS[4])))
     prob, sol = _solve(_input(ph < DURATION, ph, cmd=(0.75, 0.0, 0.3)))
-    H, g = mpc.dense_hessian(prob)
+    H, g = jax.jit(mpc.dense_hessian)(prob)
     H = np.asarray(H, np.float64)
     np.testing.assert_allclose(H, H.T, atol=1e-6 * np.abs(H).max())
     assert np.linalg.eigvalsh(H).min() > 0  # the regulariser makes it strictly convex
@@ -170,3 +175,28 @@ def test_contact_schedule_matches_phase_offsets(gi):
     else:  # gallop (phase 0.25): the diagonals move together, a quarter cycle apart
         assert same(FR, RL) and same(FL, RR)
         assert abs((stance[:, FR] == stance[:, FL]).mean() - 0.5) < 0.01
+
+
+# --------------------------------------------------------------------------- the WLS option
+def test_wls_standing_forces_carry_the_weight_inside_the_cone():
+    # the one-step balance controller, trot (every moment of the cycle has a foot down), level and
+    # at rest at the desired height: the vertical forces sum to the nominal weight with no net
+    # horizontal force or moment; with a velocity error the horizontal forces stay inside the cone
+    from sims.quadruped.gait import Obs, wls_forces
+
+    wls = jax.jit(wls_forces)
+
+    obs = Obs(height=jnp.float32(0.30), quat=jnp.array([1.0, 0.0, 0.0, 0.0]), lin_vel=jnp.zeros(3),
+              ang_vel=jnp.zeros(3), q=jnp.zeros(12), qd=jnp.zeros(12))
+    eye, feet, tn = jnp.eye(3), jnp.asarray(FEET), Tuning()
+    f = np.asarray(wls(jnp.asarray(GAITS[1]), 0.30, obs, eye, eye, feet, jnp.ones(4, bool), jnp.zeros(2), 0.0,
+                       jnp.zeros(3), tn))
+    weight = go1.TOTAL_MASS * 9.81
+    np.testing.assert_allclose(f[:, 2].sum(), weight, rtol=1e-3)
+    assert np.abs(f[:, :2].sum(axis=0)).max() < 1e-3 * weight
+    assert np.abs(np.cross(FEET, f).sum(axis=0)).max() < 1e-3 * weight * 0.1
+    f = np.asarray(wls(jnp.asarray(GAITS[1]), 0.30, obs, eye, eye, feet, jnp.array([True, False, False, True]),
+                       jnp.array([-3.0, 2.0]), 1.0, jnp.zeros(3), tn))
+    assert (f[:, 2] >= 0).all() and (f[[1, 2]] == 0).all()
+    assert (np.linalg.norm(f[:, :2], axis=1) <= tn.mu_assumed * f[:, 2] * (1 + 1e-5) + 1e-4).all()
+    assert np.linalg.norm(f[:, :2], axis=1).max() > 1.0  # the velocity error is pushed against

@@ -14,8 +14,10 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def smoke_results(tmp_path_factory):
     out = tmp_path_factory.mktemp("results")
+    # LK-GP has its own tests (tests/test_lkgp.py); here it would only add a compile
+    only = "OCCAM,OCCAM (no-meta),OCCAM (context-only),OCCAM + refine"
     assert run.main(["all", "--system", "branin", "--smoke", "--seeds", "2", "--results", str(out),
-                     "--no-progress"]) == 0
+                     "--no-progress", "--only", only]) == 0
     return out / "branin"
 
 
@@ -52,7 +54,7 @@ def test_rerunning_eval_reuses_finished_methods_and_recomputes_stale_ones(smoke_
         arrays = dict(f)
     np.savez(stale, **{**arrays, "fingerprint": np.asarray("made by another model")})
     assert run.main(["eval", "--system", "branin", "--smoke", "--seeds", "2", "--results",
-                     str(smoke_results.parent), "--no-progress"]) == 0
+                     str(smoke_results.parent), "--no-progress", "--only", "OCCAM"]) == 0
     assert fresh.stat().st_mtime_ns == before
     with np.load(stale) as f:
         assert str(f["fingerprint"]) == str(arrays["fingerprint"])  # recomputed with the right fingerprint
@@ -66,16 +68,17 @@ def test_unknown_method_names_list_the_valid_ones(smoke_results, capsys):
     assert "NOPE" in err and "'OCCAM (context-only)'" in err
 
 
-def test_cli_errors_are_clear(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "experiments.run", "train", "--system", "rocket"], cwd=ROOT,
-                       capture_output=True, text=True)
-    assert p.returncode == 2 and "rocket" in p.stderr
-    p = subprocess.run([sys.executable, "-m", "experiments.run", "train", "--system", "branin", "--results",
-                        str(tmp_path)], cwd=ROOT, capture_output=True, text=True)
-    assert p.returncode == 2 and "dataset not found" in p.stderr and str(tmp_path) in p.stderr
-    p = subprocess.run([sys.executable, "-m", "experiments.run", "dataset", "--system", "branin", "--n-tasks", "5",
-                        "--results", str(tmp_path)], cwd=ROOT, capture_output=True, text=True)
-    assert p.returncode == 2 and "--n-tasks" in p.stderr
+def test_cli_errors_are_clear(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        run.main(["train", "--system", "rocket"])
+    assert exit_.value.code == 2 and "rocket" in capsys.readouterr().err
+    assert run.main(["train", "--system", "branin", "--results", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "dataset not found" in err and str(tmp_path) in err
+    assert run.main(["dataset", "--system", "branin", "--n-tasks", "5", "--results", str(tmp_path)]) == 2
+    assert "--n-tasks" in capsys.readouterr().err
+    p = subprocess.run([sys.executable, "-m", "experiments.run", "--help"], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 0 and "train-baselines" in p.stdout  # the real entry point, once
 
 
 def test_n_tasks_runs_another_dataset_size_in_its_own_folder(tmp_path):

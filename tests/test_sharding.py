@@ -28,18 +28,22 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def _run(tmp_path, devices):
+def _start(tmp_path, devices):
     out = tmp_path / f"d{devices}"
     out.mkdir()
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
-    subprocess.run([sys.executable, "-c", SCRIPT.format(root=root, out=str(out))], env=env, check=True,
-                   timeout=600)
+    return out, subprocess.Popen([sys.executable, "-c", SCRIPT.format(root=root, out=str(out))], env=env)
+
+
+def _result(out, proc):
+    assert proc.wait(timeout=900) == 0
     return np.load(out / "out.npz")
 
 
 def test_one_and_four_devices_agree(tmp_path):
-    one, four = _run(tmp_path, 1), _run(tmp_path, 4)
+    runs = [_start(tmp_path, 1), _start(tmp_path, 4)]  # both at once: each compiles on its own core
+    one, four = (_result(*r) for r in runs)
     assert int(one["n"]) == 1 and int(four["n"]) == 4
     for k in ("metrics", "gains", "eval_gains", "eval_reward"):
         np.testing.assert_allclose(one[k], four[k], rtol=1e-5, atol=1e-6, err_msg=k)

@@ -11,6 +11,16 @@ import argparse
 import json
 from pathlib import Path
 
+READING = """How to read the tables. Benchmark rows give the raw function value averaged over the last
+trials (lower is better; Hartmann in units of 1e-4) as mean ± std over every run (test vectors x
+run seeds x training seeds); *between training seeds* is the mean ± std of the per-training-seed
+means, the part of the spread that a new training run would change; *per-vector std* is the
+paper's convention (for each test vector the std over all its runs, root-mean-squared over the
+vectors).  Robot rows give the reported reward (fixed per-system normaliser, a crashed run scores
+0 from its crash on) and the crash rate.  Folders named `<system>_paper` were made with
+`--protocol paper` (100 trials on Branin, 40 on Hartmann, uniform candidates; in-distribution test
+sets on the robots)."""
+
 TABLES = ("table", "search", "loss_comparison", "mass_drop", "friction_sweep", "drifting_grip", "sensitivity")
 
 
@@ -40,7 +50,7 @@ def main(argv=None) -> int:
         print(f"error: no results/<system>/table.md under {root}; run `make eval SYSTEM=...` first")
         return 2
     head = ["# Results", "", "Written by `make report` from the tables under `results/`. Every section names the "
-            "command, commit and config that made it; rerun them to reproduce.", ""]
+            "command, commit and config that made it; rerun them to reproduce.", "", READING, ""]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("\n".join(head + [section(f) for f in folders]) + "\n")
     print(f"[report] {len(folders)} system(s) -> {args.out}")

@@ -100,8 +100,12 @@ CONFIGS = {
         seeds=(0, 1, 2),
         n_trials=20,  # 20 segments of 75 waypoints = 5 laps
         # chosen on validation (results/racecar/sensitivity.md): a constant mild risk aversion, and a
-        # crash valued at 10 reward units (~ the reward of the 10-20 segments a crash forfeits)
-        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=10.0),
+        # crash valued at 10 reward units (~ the reward of the 10-20 segments a crash forfeits).
+        # Safe mode (docs/safety.md, chosen on validation vehicles): only gains whose predicted survival
+        # minus one posterior std is >= 0.95, else the safest gains already run without a crash;
+        # search.paper() is the paper's method.
+        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=10.0, min_survival=0.95,
+                            survival_kappa=1.0),
         x_per_trial=75 / 300,
         x_label="laps driven",
         embed_param=2,  # friction limit

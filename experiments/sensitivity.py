@@ -56,6 +56,11 @@ SAFE_GRID = (
     ("trust 0.2 + chance 0.8", dict(trust_radius=0.2, min_survival=0.8), None),
     ("trust 0.1 + chance 0.8, kappa 1", dict(trust_radius=0.1, min_survival=0.8, survival_kappa=1.0), None),
     ("trust 0.2 + chance 0.8, w_s 10", dict(trust_radius=0.2, min_survival=0.8, survival_weight=10.0), None),
+    ("w_s 10", dict(survival_weight=10.0), None),
+    ("chance 0.8, kappa 1, w_s 10", dict(min_survival=0.8, survival_kappa=1.0, survival_weight=10.0), None),
+    ("trust 0.1 + chance 0.8, kappa 1, w_s 10",
+     dict(trust_radius=0.1, min_survival=0.8, survival_kappa=1.0, survival_weight=10.0), None),
+    ("trust 0.05 + chance 0.9, kappa 1", dict(trust_radius=0.05, min_survival=0.9, survival_kappa=1.0), None),
     ("warm + trust 0.1", dict(trust_radius=0.1), True),
     ("warm + trust 0.2 + chance 0.8", dict(trust_radius=0.2, min_survival=0.8), True),
 )
@@ -114,7 +119,7 @@ def _adapter(model, system, search, warm: bool):
     return adapters.occam(model, search, first_gains=adapters.nominal(system).gains_unit if warm else None)
 
 
-def safe_grid(cfg, system, model, root: Path, seeds, n_val: int) -> str:
+def safe_grid(cfg, system, model, root: Path, seeds, n_val: int, only=None) -> str:
     params, tasks, nominal_ep = validation_vehicles(system, cfg, seeds, n_val)
     print(f"[safe] {params.shape[0]} of {n_val} validation vehicles complete the nominal initial segment")
     base = cfg.search.paper()
@@ -122,6 +127,8 @@ def safe_grid(cfg, system, model, root: Path, seeds, n_val: int) -> str:
     checks = [survival_mismatches(system, nominal_ep)]
     rows, stats = [], []
     for label, over, warm in SAFE_GRID:
+        if only and label not in only:
+            continue
         search = dataclasses.replace(base, **over)
         warm = cfg.warm_start if warm is None else warm
         t0 = time.time()
@@ -186,6 +193,7 @@ def main(argv=None) -> int:
     ap.add_argument("--safe-test", action="store_true",
                     help="the config's safe mode vs the paper's method vs Nominal on the test set(s)")
     ap.add_argument("--test-seeds", default=None, help="comma-separated test-set seeds (default: the config's)")
+    ap.add_argument("--settings", default=None, help="';'-separated labels of SAFE_GRID to run (default: all)")
     ap.add_argument("--n-val", type=int, default=64, help="validation vehicles drawn (robots)")
     ap.add_argument("--folder", default=None, help="results sub-folder (default: the system name)")
     ap.add_argument("--system-option", action="append", default=[],
@@ -206,7 +214,8 @@ def main(argv=None) -> int:
     if args.safe or args.safe_test:
         seeds = list(range(100, 100 + args.seeds))
         if args.safe:
-            safe_grid(cfg, system, model, root, seeds, args.n_val)
+            safe_grid(cfg, system, model, root, seeds, args.n_val,
+                      args.settings.split(";") if args.settings else None)
         if args.safe_test:
             test_seeds = [int(v) for v in args.test_seeds.split(",")] if args.test_seeds else [cfg.test_seed]
             safe_test(cfg, system, model, root, test_seeds, list(cfg.seeds))

@@ -127,9 +127,13 @@ CONFIGS = {
         n_test=16,  # 15 out-of-distribution vectors + a Hummingbird-class vehicle, x 3 test ellipses
         seeds=(0, 1, 2, 3, 4),
         n_trials=20,  # as the real-Crazyflie runs of the paper
-        # chosen on validation (results/quadrotor/sensitivity.md): constant mild risk aversion, no
-        # survival term, and the nominal gains at trial 0 (validation 0.963 vs 0.761 without them)
-        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=0.0),
+        # chosen on validation (results/quadrotor/sensitivity.md): constant mild risk aversion and the
+        # nominal gains at trial 0 (validation 0.963 vs 0.761 without them).  Safe mode (docs/safety.md,
+        # chosen on validation vehicles): candidates within 0.1 (normalised) of gains already flown
+        # without a crash, P(survive) - 1 std >= 0.8 else the safest gains flown, survival at 10 reward
+        # units; search.paper() is the search without the safe mode.
+        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=10.0, min_survival=0.8,
+                            survival_kappa=1.0, trust_radius=0.1),
         warm_start=True,
         x_per_trial=4.0,
         x_label="flight time (s)",

@@ -159,9 +159,12 @@ def safe_test(cfg, system, model, root: Path, test_seeds, seeds) -> str:
     rows = []
     for ts in test_seeds:
         params, tasks = system.test_set(cfg.test_set, jax.random.PRNGKey(ts), cfg.n_test)
-        for name, ad in (("OCCAM (safe mode)", _adapter(model, system, cfg.search, cfg.warm_start)),
-                         ("OCCAM (paper)", _adapter(model, system, cfg.search.paper(), cfg.warm_start)),
-                         ("Nominal", adapters.nominal(system))):
+        methods = [("OCCAM (safe mode)", _adapter(model, system, cfg.search, cfg.warm_start)),
+                   ("OCCAM (paper)", _adapter(model, system, cfg.search.paper(), cfg.warm_start))]
+        if cfg.search.survival_weight != 0.0:  # the paper's acquisition has no survival term
+            methods.append(("OCCAM (paper, no survival term)", _adapter(
+                model, system, dataclasses.replace(cfg.search.paper(), survival_weight=0.0), cfg.warm_start)))
+        for name, ad in (*methods, ("Nominal", adapters.nominal(system))):
             t0 = time.time()
             st = robot_stats(evaluate(system, ad, params, tasks, seeds, cfg.n_trials, progress=False), cfg.last_k)
             rows.append(dict(test_seed=ts, method=name, **_fmt(st)))

@@ -43,6 +43,7 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--results", default="results")
     ap.add_argument("--out", default="docs/results.md")
+    ap.add_argument("--note", default="", help="a line on the run conditions (e.g. other jobs sharing the machine)")
     args = ap.parse_args(argv)
     root = Path(args.results)
     folders = sorted(p for p in root.glob("*") if (p / "table.md").exists())
@@ -51,6 +52,8 @@ def main(argv=None) -> int:
         return 2
     head = ["# Results", "", "Written by `make report` from the tables under `results/`. Every section names the "
             "command, commit and config that made it; rerun them to reproduce.", "", READING, ""]
+    if args.note:
+        head += [args.note, ""]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("\n".join(head + [section(f) for f in folders]) + "\n")
     print(f"[report] {len(folders)} system(s) -> {args.out}")

@@ -17,12 +17,15 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
+
+from occam_jax.system import named
 
 # --------------------------------------------------------------------------- dimensions
 LEG_NAMES = ("FR", "FL", "RR", "RL")
@@ -161,16 +164,25 @@ def mjx_data(dt: float = 0.005, iterations: int = 1, ls_iterations: int = 5):
         return mjx.make_data(mjx_model(dt, iterations, ls_iterations), impl="jax")
 
 
+class QuadrupedParams(NamedTuple):
+    """The randomised physical parameters theta (4,)."""
+
+    payload: jax.Array  # kg added to the trunk
+    motor_strength: jax.Array  # scale of every joint's torque limit
+    friction: jax.Array  # ground friction coefficient
+    restitution: jax.Array  # ground restitution
+
+
 def robot_model(theta, dt: float = 0.005, iterations: int = 1, ls_iterations: int = 5):
     """The cached model with this robot's payload, friction and restitution.
 
-    theta = [payload kg, motor strength, friction mu, restitution]; motor strength is applied
-    to the torques by the caller.  vmap over ``theta`` batches body_mass, geom_friction and
-    geom_solref only.
+    theta (4,) = QuadrupedParams as an array; motor strength is applied to the torques by the
+    caller.  vmap over ``theta`` batches body_mass, geom_friction and geom_solref only.
     """
     m = mjx_model(dt, iterations, ls_iterations)
+    p = named(QuadrupedParams, theta)
     contact = np.array((FLOOR_GEOM,) + foot_geoms(dt, iterations, ls_iterations))
-    mass = m.body_mass.at[TRUNK_BODY].set(TRUNK_MASS + theta[0])
-    friction = m.geom_friction.at[contact, 0].set(theta[2])
-    solref = m.geom_solref.at[contact].set(contact_solref(theta[3]))
+    mass = m.body_mass.at[TRUNK_BODY].set(TRUNK_MASS + p.payload)
+    friction = m.geom_friction.at[contact, 0].set(p.friction)
+    solref = m.geom_solref.at[contact].set(contact_solref(p.restitution))
     return m.replace(body_mass=mass, geom_friction=friction, geom_solref=solref)

@@ -18,11 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from occam_jax.system import Box, Context, ParamSpace, Segment, System
+from occam_jax.system import Box, Context, ParamSpace, Segment, System, named
 
 from . import gait, go1
 
-PARAM_NAMES = ("payload", "motor_strength", "friction", "restitution")
+PARAM_NAMES = go1.QuadrupedParams._fields
 # paper Table 9; restitution full-box high 0.5 as in the authors' code (the table's 5.0 is a typo)
 PARAM_SPACE = ParamSpace(
     names=PARAM_NAMES,
@@ -191,7 +191,7 @@ class QuadrupedSystem(System):
         gains = jnp.clip(jnp.asarray(gains, jnp.float32), lo, hi)
         cmd = jnp.asarray(task, jnp.float32)
         model = go1.robot_model(params, *self._mj())
-        strength = params[1]
+        strength = named(go1.QuadrupedParams, params).motor_strength
         d0 = go1.mjx_data(*self._mj()).replace(qpos=state.qpos, qvel=state.qvel, qacc_warmstart=state.qacc_warmstart)
         cos_tilt = float(np.cos(self.crash_tilt))
         worst_tau = float(np.linalg.norm(go1.TORQUE_LIMIT))

@@ -284,8 +284,9 @@ def write_reports(cfg: ExperimentConfig, root: Path, system, results: dict, titl
             if m in results}
     md = report.write_table(report.benchmark_rows(system.name, main, cfg.last_k), root / "table",
                             f"{title} (supp. Table 10 rows)")
-    search_rows = report.benchmark_rows(system.name, {m: results[m] for m in ("OCCAM", "OCCAM + refine")
-                                                      if m in results}, cfg.last_k)
+    pair = ("OCCAM", "OCCAM + refine")
+    search_rows = report.benchmark_rows(system.name, {m: results[m] for m in pair}, cfg.last_k) if all(
+        m in results for m in pair) else []
     if search_rows:
         report.write_table(search_rows, root / "search", f"{system.name}: random search vs + gradient refinement "
                                                           "(equal model-evaluation budget)")

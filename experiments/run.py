@@ -143,6 +143,8 @@ def methods(cfg: ExperimentConfig, root: Path, system) -> dict[str, Method]:
     }
     for row, (ads, fps) in baselines.load_adapters(cfg, root, system, model_dir).items():
         out[row] = Method(tuple(ads), system, tuple(fingerprint(fp, row, cfg.search, cfg.n_trials) for fp in fps))
+    if cfg.search.safe_mode:  # the paper's search beside the safe mode
+        out["OCCAM (paper)"] = learned(adapters.occam, search=cfg.search.paper())
     if (model_dir(root, cfg.train_seeds[0], "model_nll") / "model.json").exists():
         out["OCCAM (NLL loss)"] = learned(adapters.occam, "model_nll")
     if system.is_robot:  # the fixed-gain baselines: nominal gains, on the system and on its controller variants
@@ -159,6 +161,8 @@ def lk_gp_adapter(phase1_model, search, n_trials: int):
 def method_names(cfg: ExperimentConfig, system) -> list[str]:
     names = ["OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM + refine", "OCCAM (NLL loss)", "LK-GP",
              *(b.row for b in baselines.baselines(cfg, system).values())]
+    if cfg.search.safe_mode:
+        names.append("OCCAM (paper)")
     if system.is_robot:
         names += ["Nominal", *system.baseline_variants()]
     return names

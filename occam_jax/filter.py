@@ -5,9 +5,9 @@ Measurement model  y = Phi^T w + v,  v ~ N(0, R);  process model  w' = w + q,  q
 covariance update is the Joseph form, symmetrised, so it stays positive definite in float32.
 
 The matrices are tiny (B <= 15, M <= 5) and training vmaps the filter over tasks and seeds.
-Products are therefore written as broadcast multiply-and-sum and the M x M Cholesky solve is
-unrolled, so that XLA fuses a whole update into a few loops over the batch instead of calling
-a matrix kernel per task (on CPU that kernel call dominates and grows with the batch).
+Small products are therefore written as broadcast multiply-and-sum and the M x M Cholesky solve
+is unrolled, so that XLA fuses them into loops over the batch instead of calling a matrix kernel
+(or LAPACK) per task; larger products (every product at B = 15) stay dots.
 """
 from __future__ import annotations
 
@@ -19,6 +19,9 @@ import jax.scipy.linalg as jsl
 
 # largest M x M system solved by the unrolled Cholesky; larger ones use LAPACK
 UNROLL_MAX = 8
+# largest product n k m written as a multiply-and-sum (n_bases 5: every product; 15: none, the fused
+# products then cost more than the dots under a seed vmap)
+FUSED_MAX = 128
 
 
 class Belief(NamedTuple):
@@ -33,8 +36,12 @@ def symmetrise(a):
 
 
 def matmul(a, b):
-    """a (..., n, k) @ b (..., k, m) as a broadcast product and a sum (fuses under vmap)."""
-    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+    """a (..., n, k) @ b (..., k, m): a broadcast product and a sum when n k m is small (XLA fuses it
+    with its neighbours under vmap), else a dot (the products would dominate)."""
+    n, k = a.shape[-2:]
+    if n * k * b.shape[-1] <= FUSED_MAX:
+        return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+    return a @ b
 
 
 def _cholesky_unrolled(a):

@@ -24,27 +24,20 @@ from flax import struct
 
 from occam_jax.baselines.gp import GammaPriors, MaternGP, fit_map, matern_posterior, matern_predict
 from occam_jax.model import OccamModel
-from occam_jax.search import SearchConfig, candidates
+from occam_jax.search import AdaptInfo, SearchConfig, candidates
 from occam_jax.system import Context
 
 __all__ = ["LKGPAdapter", "LKGPConfig", "LKGPState", "lk_gp"]
 
 
 def adapt_info(score, mean, std, beta):
-    """The evaluation loop's info tuple (``AdaptInfo`` where the search module has it)."""
-    from occam_jax import search as _search
-
-    z = jnp.zeros((), jnp.float32)
-    if hasattr(_search, "AdaptInfo"):
-        return _search.AdaptInfo(score, mean, std, beta, jnp.ones(()), jnp.zeros((), bool))
-    return _search.SearchInfo(score, mean, std, beta + z)
+    """The evaluation loop's info tuple: predicted survival 1, no fallback (the GP has no safe mode)."""
+    return AdaptInfo(score, mean, std, beta, jnp.ones(()), jnp.zeros((), bool))
 
 
 def static_search(search: SearchConfig) -> SearchConfig:
     """The candidate sizes of ``search`` with its traced numbers zeroed (one compile per size)."""
-    if hasattr(search, "static"):
-        return search.static()
-    return dataclasses.replace(search, beta0=0.0, beta_step=0.0)
+    return search.static()
 
 
 def gains_ok(gains_unit, tol: float = 1e-6):

@@ -124,15 +124,46 @@ class TrainingCheckpoints:
         return state, meta
 
 
-def save_model(path, model: OccamModel, extra: dict | None = None, fingerprint: str | None = None) -> Path:
-    """Write ``model`` to the folder ``path`` (overwriting); ``fingerprint`` = hash of what made it."""
+def _write_bundle(path, tree, meta_name: str, info: dict) -> Path:
+    """The arrays of ``tree`` under ``path/arrays`` (orbax) and ``info`` as ``path/meta_name``."""
     path = Path(path).absolute()
     path.mkdir(parents=True, exist_ok=True)
     with ocp.StandardCheckpointer() as ckptr:
-        ckptr.save(path / "arrays", _to_tree(model), force=True)
-    info = dict(format=_FORMAT, config=dataclasses.asdict(model.config), fingerprint=fingerprint, extra=extra or {})
-    (path / "model.json").write_text(json.dumps(info, indent=1))
+        ckptr.save(path / "arrays", _to_tree(tree), force=True)
+    (path / meta_name).write_text(json.dumps(info, indent=1))
     return path
+
+
+def _read_info(path: Path, meta_name: str, fmt: str, missing: str) -> dict:
+    """The JSON ``path/meta_name`` of format ``fmt`` (FileNotFoundError ``missing``; ValueError if corrupt)."""
+    meta = path / meta_name
+    if not meta.exists():
+        raise FileNotFoundError(missing)
+    try:
+        info = json.loads(meta.read_text())
+    except ValueError as err:
+        raise ValueError(f"{path} has a corrupt {meta_name}: {err}") from None
+    if not isinstance(info, dict) or info.get("format") != fmt:
+        raise ValueError(f"{path} has a corrupt {meta_name}: unknown format "
+                         f"{info.get('format') if isinstance(info, dict) else info!r}")
+    info.setdefault("fingerprint", None)
+    return info
+
+
+def _restore_bundle(path: Path, template):
+    """The arrays under ``path/arrays`` in ``template``'s structure (ValueError if corrupt)."""
+    try:
+        with ocp.StandardCheckpointer() as ckptr:
+            tree = ckptr.restore(path / "arrays", _to_tree(template))
+    except Exception as err:
+        raise ValueError(f"{path} is corrupt or incomplete: {_short(err)}") from None
+    return jax.tree.map(jnp.asarray, _from_tree(template, tree))
+
+
+def save_model(path, model: OccamModel, extra: dict | None = None, fingerprint: str | None = None) -> Path:
+    """Write ``model`` to the folder ``path`` (overwriting); ``fingerprint`` = hash of what made it."""
+    info = dict(format=_FORMAT, config=dataclasses.asdict(model.config), fingerprint=fingerprint, extra=extra or {})
+    return _write_bundle(path, model, "model.json", info)
 
 
 def _template(config: ModelConfig) -> OccamModel:
@@ -147,18 +178,13 @@ def _template(config: ModelConfig) -> OccamModel:
 def model_info(path) -> dict:
     """The ``model.json`` of a saved model: format, config, fingerprint (None if not recorded), extra."""
     path = Path(path).absolute()
-    meta = path / "model.json"
-    if not meta.exists():
-        raise FileNotFoundError(f"no OCCAM model at {path} (missing model.json); train one with `make train`")
+    info = _read_info(path, "model.json", _FORMAT,
+                      f"no OCCAM model at {path} (missing model.json); train one with `make train`")
     try:
-        info = json.loads(meta.read_text())
-        if not isinstance(info, dict) or info.get("format") != _FORMAT:
-            raise ValueError(f"unknown format {info.get('format') if isinstance(info, dict) else info!r}")
-        info.setdefault("fingerprint", None)
         cfg = info["config"]
         info["config"] = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
-    except (ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"model checkpoint {path} has a corrupt model.json: {err}") from None
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        raise ValueError(f"{path} has a corrupt model.json: {err}") from None
     return info
 
 
@@ -176,13 +202,7 @@ def load_model(path, fingerprint: str | None = None) -> OccamModel:
     info = model_info(path)
     if fingerprint is not None:
         check_fingerprint(path, info["fingerprint"], fingerprint, "a model")
-    template = _template(info["config"])
-    try:
-        with ocp.StandardCheckpointer() as ckptr:
-            tree = ckptr.restore(path / "arrays", _to_tree(template))
-    except Exception as err:
-        raise ValueError(f"model checkpoint {path} is corrupt or incomplete: {_short(err)}") from None
-    return jax.tree.map(jnp.asarray, _from_tree(template, tree))
+    return _restore_bundle(path, _template(info["config"]))
 
 
 # ---------------------------------------------------------------------------------------
@@ -196,29 +216,14 @@ def save_tree(path, tree, extra: dict | None = None, fingerprint: str | None = N
     Static fields (configs) are not stored: :func:`load_tree` takes a template of the same
     structure, e.g. ``jax.eval_shape`` of the training program that made ``tree``.
     """
-    path = Path(path).absolute()
-    path.mkdir(parents=True, exist_ok=True)
-    with ocp.StandardCheckpointer() as ckptr:
-        ckptr.save(path / "arrays", _to_tree(tree), force=True)
     info = dict(format=_TREE_FORMAT, type=type(tree).__name__, fingerprint=fingerprint, extra=extra or {})
-    (path / "tree.json").write_text(json.dumps(info, indent=1))
-    return path
+    return _write_bundle(path, tree, "tree.json", info)
 
 
 def tree_info(path) -> dict:
     """The ``tree.json`` of a folder written by :func:`save_tree`."""
     path = Path(path).absolute()
-    meta = path / "tree.json"
-    if not meta.exists():
-        raise FileNotFoundError(f"no saved model at {path} (missing tree.json)")
-    try:
-        info = json.loads(meta.read_text())
-        if not isinstance(info, dict) or info.get("format") != _TREE_FORMAT:
-            raise ValueError(f"unknown format {info.get('format') if isinstance(info, dict) else info!r}")
-    except ValueError as err:
-        raise ValueError(f"{path} has a corrupt tree.json: {err}") from None
-    info.setdefault("fingerprint", None)
-    return info
+    return _read_info(path, "tree.json", _TREE_FORMAT, f"no saved model at {path} (missing tree.json)")
 
 
 def load_tree(path, template, fingerprint: str | None = None):
@@ -232,12 +237,6 @@ def load_tree(path, template, fingerprint: str | None = None):
     info = tree_info(path)
     if fingerprint is not None:
         check_fingerprint(path, info["fingerprint"], fingerprint, "a model")
-    template = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), template)
     if type(template).__name__ != info["type"]:
         raise ValueError(f"{path} holds a {info['type']}, expected a {type(template).__name__}")
-    try:
-        with ocp.StandardCheckpointer() as ckptr:
-            tree = ckptr.restore(path / "arrays", _to_tree(template))
-    except Exception as err:
-        raise ValueError(f"{path} is corrupt or incomplete: {_short(err)}") from None
-    return jax.tree.map(jnp.asarray, _from_tree(template, tree))
+    return _restore_bundle(path, jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), template))

@@ -1,4 +1,5 @@
-"""The pipeline: ``python -m experiments.run {dataset,train,train-nll,train-baselines,eval,all,normaliser,sweep} --system NAME``.
+"""The pipeline: ``python -m experiments.run {dataset,train,train-nll,train-baselines,eval,all,paper,normaliser,sweep}
+--system NAME``.
 
 Everything goes under ``<results>/<system>/``: ``dataset/`` (resumable chunks + dataset.npz),
 ``train/`` (orbax training checkpoints, resumable), ``models/seed_<k>/{model,model_phase1,reptile,fpacoh}`` (one

@@ -36,7 +36,7 @@ import optax
 from flax import struct
 
 from occam_jax.baselines.gp import condition, gaussian_kl, log_marginal, predict, rbf
-from occam_jax.baselines.lkgp import adapt_info, gains_ok, ring_push, static_search
+from occam_jax.baselines.lkgp import adapt_info, gains_ok, ring_push
 from occam_jax.model import Scalers
 from occam_jax.search import SearchConfig, candidates
 from occam_jax.system import Context
@@ -344,5 +344,5 @@ def f_pacoh(model: FPACOHModel, n_trials: int, search: SearchConfig = SearchConf
     if n_trials < 1:
         raise ValueError(f"n_trials must be >= 1, got {n_trials}")
     return FPACOHAdapter(model=model, beta0=jnp.asarray(search.beta0, jnp.float32),
-                         beta_step=jnp.asarray(search.beta_step, jnp.float32), search=static_search(search),
+                         beta_step=jnp.asarray(search.beta_step, jnp.float32), search=search.static(),
                          n_trials=n_trials, guaranteed=guaranteed)

@@ -35,11 +35,6 @@ def adapt_info(score, mean, std, beta):
     return AdaptInfo(score, mean, std, beta, jnp.ones(()), jnp.zeros((), bool))
 
 
-def static_search(search: SearchConfig) -> SearchConfig:
-    """The candidate sizes of ``search`` with its traced numbers zeroed (one compile per size)."""
-    return search.static()
-
-
 def gains_ok(gains_unit, tol: float = 1e-6):
     """() bool: finite and inside [0, 1]."""
     return jnp.all(jnp.isfinite(gains_unit) & (gains_unit >= -tol) & (gains_unit <= 1.0 + tol))
@@ -193,4 +188,4 @@ def lk_gp(phase1_model: OccamModel, n_trials: int, search: SearchConfig = Search
     cfg = LKGPConfig(n_trials=n_trials, n_explore=n_explore, fit_steps=fit_steps, lr=lr, uncertainty=uncertainty,
                      guaranteed=guaranteed)
     return LKGPAdapter(model=phase1_model, beta0=jnp.asarray(search.beta0, jnp.float32),
-                       beta_step=jnp.asarray(search.beta_step, jnp.float32), search=static_search(search), config=cfg)
+                       beta_step=jnp.asarray(search.beta_step, jnp.float32), search=search.static(), config=cfg)

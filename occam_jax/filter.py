@@ -97,8 +97,11 @@ def update(belief: Belief, phi, y, Q, R) -> Belief:
     # K = Sigma^- Phi S^-1  computed as (S^-1 Phi^T Sigma^-)^T
     gain = psd_solve(S, cov_phi.T).T  # (B, M)
     mean = belief.mean + jnp.sum(gain * innovation, -1)
-    I_KH = jnp.eye(phi.shape[0], dtype=phi.dtype) - matmul(gain, phi.T)
-    cov = matmul(matmul(I_KH, cov_prior), I_KH.T) + matmul(matmul(gain, R), gain.T)
+    # Joseph form (I - K Phi^T) Sigma^- (I - K Phi^T)^T + K R K^T, expanded with C = Sigma^- Phi and
+    # S K^T = C^T into Sigma^- - K C^T - C K^T + K S K^T: first-order insensitive to errors in K like
+    # the product form, at O(B^2 M) instead of O(B^3) per update
+    KC = matmul(gain, cov_phi.T)  # (B, B)
+    cov = cov_prior - KC - KC.T + matmul(matmul(gain, S), gain.T)
     return Belief(mean, symmetrise(cov))
 
 
@@ -132,5 +135,5 @@ def filter_sequence(belief: Belief, phis, ys, Q, R, mask=None) -> Belief:
         phi, y, m = inputs
         return masked_update(b, phi, y, Q, R, m), None
 
-    final, _ = jax.lax.scan(step, belief, (phis, ys, mask))
+    final, _ = jax.lax.scan(jax.checkpoint(step), belief, (phis, ys, mask))
     return final

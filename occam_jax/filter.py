@@ -2,7 +2,9 @@
 
 Measurement model  y = Phi^T w + v,  v ~ N(0, R);  process model  w' = w + q,  q ~ N(0, Q).
 ``B`` = number of bases, ``M`` = number of metrics.  All solves use Cholesky factors; the
-covariance update is the Joseph form, symmetrised, so it stays positive definite in float32.
+covariance update is the Joseph form expanded to O(B^2 M) terms (first-order insensitive to
+rounding in the gain, like the product form) and symmetrised.  ``filter_sequence`` recomputes
+each step in the backward pass instead of storing its intermediates.
 
 The matrices are tiny (B <= 15, M <= 5) and training vmaps the filter over tasks and seeds.
 Small products are therefore written as broadcast multiply-and-sum and the M x M Cholesky solve

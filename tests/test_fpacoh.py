@@ -163,14 +163,40 @@ def test_invalid_observations_never_enter(trained):
     k = jax.random.PRNGKey(0)
     state = observe(adapter, state, jnp.asarray([0.3, 0.4]), jnp.asarray([12.0]), jnp.asarray(True), k)
     assert int(state.n_obs) == 1
-    np.testing.assert_allclose(state.t[0], (-(12.0 - adapter.model.scalers.metric_mean[0])
-                                            / adapter.model.scalers.metric_std[0] - adapter.model.t_mean)
-                               / adapter.model.t_std, rtol=1e-5)
     for g, m, v in (([0.5, 0.5], [3.0], False), ([0.5, 0.5], [np.nan], True), ([0.5, 1.5], [3.0], True)):
         new = observe(adapter, state, jnp.asarray(g), jnp.asarray(m), jnp.asarray(v), k)
         assert int(new.trial) == int(state.trial) + 1
-        for name in ("x", "t", "mask", "n_obs"):
-            np.testing.assert_array_equal(getattr(new, name), getattr(state, name))
+        for a, b in zip(jax.tree.leaves((new.feats, new.post, new.n_obs)), jax.tree.leaves((state.feats, state.post,
+                                                                                              state.n_obs))):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_the_online_posterior_is_the_dense_posterior_of_the_valid_observations(trained):
+    system, _, _, _, models, _ = trained
+    model = jax.tree.map(lambda a: a[0], models)
+    adapter = f_pacoh(model, 5, SEARCH)
+    state = adapter.init(system.empty_context(), None)
+    k = jax.random.PRNGKey(0)
+    offered = [([0.3, 0.4], 12.0, True), ([0.5, 0.5], 3.0, False), ([0.7, 0.2], 5.0, True), ([0.2, 0.2], np.nan, True),
+               ([0.1, 0.9], 20.0, True), ([0.3, 0.41], 11.0, True), ([0.9, 0.6], 2.0, True)]
+    for g, m, v in offered:
+        state = observe(adapter, state, jnp.asarray(g), jnp.asarray([m]), jnp.asarray(v), k)
+    assert int(state.n_obs) == 5
+    # a full buffer keeps its first five valid observations
+    full = observe(adapter, state, jnp.asarray([0.6, 0.6]), jnp.asarray([1.0]), jnp.asarray(True), k)
+    for a, b in zip(jax.tree.leaves((full.feats, full.post)), jax.tree.leaves((state.feats, state.post))):
+        np.testing.assert_array_equal(a, b)
+    # the reference: the dense posterior (checked against the textbook formulas above) of the valid points,
+    # with the standardised reward written out (Branin: one metric, cost weight -1)
+    s = model.scalers
+    kept = [(g, m) for g, m, v in offered if v and np.isfinite(m)]
+    x = model.standardise(jnp.asarray([g for g, _ in kept]))
+    t = (-(jnp.asarray([m for _, m in kept]) - s.metric_mean[0]) / s.metric_std[0] - model.t_mean) / model.t_std
+    xs = model.standardise(jax.random.uniform(jax.random.PRNGKey(3), (64, 2)).at[0].set(jnp.asarray([0.3, 0.4])))
+    got = jax.jit(lambda m, st, a: m.whitened_predict(st.feats, st.post, a))(model, state, xs)
+    ref = jax.jit(lambda m, *a: m.posterior_predict(*a))(model, x, t, jnp.ones(5, bool), xs)
+    np.testing.assert_allclose(got[0], ref[0], rtol=1e-4, atol=1e-4 * float(model.t_std))
+    np.testing.assert_allclose(got[1], ref[1], rtol=1e-3)
 
 
 def test_runs_under_jit_vmap_and_the_evaluation_loop_on_branin(trained):

@@ -162,3 +162,79 @@ def test_map_fit_has_finite_gradients_and_lowers_the_objective(problem):
     assert v < v0 - 0.1
     norm = lambda t: np.sqrt(sum(float(jnp.sum(a**2)) for a in jax.tree.leaves(t)))  # noqa: E731
     assert norm(g) < 0.5 * norm(g0)  # near a stationary point of the MAP objective
+
+
+def test_rbf_matmul_is_the_rbf_kernel():
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(0, 2, (9, 3)), rng.normal(0, 2, (6, 3))
+    b[0] = a[2]  # distance 0: the output scale
+    ls, os_ = np.array([0.7, 1.3, 2.1]), 1.7
+    got = jax.jit(gp.rbf_matmul)(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32), ls, os_)
+    np.testing.assert_allclose(got, np_rbf(a, b, ls, os_), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(got[2, 0], os_, rtol=1e-6)
+
+
+@jax.jit
+def grow(white_n, slots, k_rows, y, ok, noise, os_):
+    """Append the points one by one: slot i gets point i with k_rows[i] = k(all points, point i)."""
+    def step(post, inp):
+        slot, k_new, r, o = inp
+        return gp.append(post, slot, k_new, os_, r, noise, o), None
+    post, _ = jax.lax.scan(step, white_n, (slots, k_rows, y, ok))
+    return post
+
+
+def test_appended_posterior_equals_the_dense_closed_form():
+    # 40 points in 50 slots, in slot order; 6 of the offered observations are rejected (ok=False)
+    rng = np.random.default_rng(5)
+    n, N, F = 46, 50, 3
+    x = rng.uniform(-2, 2, (n, F))
+    x[7] = x[3] + 1e-3  # a near-duplicate: the ill-conditioned case
+    y = np.sin(x).sum(-1) + 0.1 * rng.normal(size=n)
+    ok = np.ones(n, bool)
+    ok[[0, 5, 6, 20, 33, 45]] = False
+    slots = np.cumsum(ok) - ok  # the adapter's rule: the next free slot
+    ls, os_, noise = np.array([0.8, 1.1, 0.6]), 1.4, 1e-3
+    # row i: k(x_j, x_i) for the point held in each slot j so far (garbage in slots not yet filled)
+    held = np.full((N, F), 9.0)
+    k_rows = np.zeros((n, N))
+    for i in range(n):
+        k_rows[i] = np_rbf(held, x[i:i + 1], ls, os_)[:, 0]
+        k_rows[i, slots[i]:] = rng.normal(0, 9, N - slots[i])  # padding: never read
+        if ok[i]:
+            held[slots[i]] = x[i]
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    post = grow(gp.whitened_empty(N), jnp.asarray(slots), f32(k_rows), f32(y), jnp.asarray(ok), noise, os_)
+    m = int(ok.sum())
+    np.testing.assert_array_equal(post.mask, np.arange(N) < m)
+    xv, yv = x[ok], y[ok]
+    K = np_rbf(xv, xv, ls, os_) + noise * np.eye(m)
+    # W^T W is the inverse on the valid block
+    W = np.asarray(post.white, np.float64)[:m, :m]
+    np.testing.assert_allclose(W.T @ W @ K, np.eye(m), atol=2e-4)
+    # predictions: the textbook formulas (float64) and the dense Cholesky path
+    xs = rng.uniform(-2, 2, (30, F))
+    xs[0] = xv[4]
+    ks = np.zeros((N, 30))
+    ks[:m] = np_rbf(xv, xs, ls, os_)
+    ks[m:] = rng.normal(0, 9, (N - m, 30))  # padded rows: ignored
+    mean, var = jax.jit(gp.whitened_predict)(post, f32(ks), jnp.full(30, os_, jnp.float32))
+    mean_ref = ks[:m].T @ np.linalg.solve(K, yv)
+    var_ref = os_ - np.einsum("ij,ij->j", ks[:m], np.linalg.solve(K, ks[:m]))
+    np.testing.assert_allclose(mean, mean_ref, rtol=1e-4, atol=2e-4)
+    np.testing.assert_allclose(var, var_ref, rtol=2e-3, atol=1e-5)
+    Kp = np.zeros((N, N))
+    Kp[:m, :m] = K - noise * np.eye(m)
+    dense = jax.jit(lambda *a: gp.predict(gp.condition(*a[:4]), *a[4:]))(
+        f32(Kp), f32(np.r_[yv, np.zeros(N - m)]), noise, post.mask, f32(ks), jnp.full(30, os_, jnp.float32))
+    np.testing.assert_allclose(mean, dense[0], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(var, dense[1], rtol=2e-3, atol=1e-5)
+
+
+def test_append_leaves_a_filled_slot_and_a_rejected_point_alone():
+    post = grow(gp.whitened_empty(4), jnp.asarray([0, 1]), jnp.asarray([[0.0, 0, 0, 0], [0.5, 0, 0, 0]]),
+                jnp.asarray([1.0, 2.0]), jnp.asarray([True, True]), 0.1, 1.0)
+    for slot, ok in ((1, True), (2, False)):  # slot 1 is taken; ok=False
+        again = jax.jit(gp.append)(post, slot, jnp.asarray([0.3, 0.2, 0.0, 0.0]), 1.0, 5.0, 0.1, ok)
+        for a, b in zip(again, post):
+            np.testing.assert_array_equal(a, b)

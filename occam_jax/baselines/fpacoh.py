@@ -21,7 +21,10 @@ hyper-prior is a zero-mean GP with squared-exponential kernel, lengthscale 0.2 a
 decay on every parameter, ``n_steps`` steps, all in one ``lax.scan``.
 
 Online: the exact GP posterior of the learned prior on all valid points so far (padded, masked),
-acquisition ``mean + beta_t * std`` of the predictive reward over uniform candidates.
+acquisition ``mean + beta_t * std`` of the predictive reward over uniform candidates.  The posterior
+is kept as an inverse Cholesky factor that grows by one row per observation (:func:`gp.append`), so a
+trial costs one (N, N) x (N, K) matmul over the K candidates instead of a factorisation and a
+triangular solve.
 """
 from __future__ import annotations
 
@@ -35,7 +38,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from occam_jax.baselines.gp import condition, gaussian_kl, log_marginal, predict, rbf
+from occam_jax.baselines.gp import (Whitened, append, condition, gaussian_kl, log_marginal, predict, rbf, rbf_matmul,
+                                  whitened_empty, whitened_predict)
 from occam_jax.baselines.lkgp import adapt_info, gains_ok, ring_push
 from occam_jax.model import Scalers
 from occam_jax.search import SearchConfig, candidates
@@ -166,9 +170,22 @@ class FPACOHModel:
         f_tr, f_te = self.feature_fn(x_train), self.feature_fn(x_test)
         post = condition(self.kernel(f_tr, f_tr), t_train - self.mean_fn(x_train), self.noise(), mask)
         res, var = predict(post, self.kernel(f_tr, f_te), jnp.full((x_test.shape[0],), self.outputscale()))
-        mean = self.mean_fn(x_test) + res
-        std = jnp.sqrt(var + self.noise())
-        return mean * self.t_std + self.t_mean, std * self.t_std
+        return self._reward_units(self.mean_fn(x_test) + res, var)
+
+    def whitened_predict(self, feats, post: Whitened, x_test):
+        """:meth:`posterior_predict` from an incremental posterior: ``feats`` (N, F) the features of its
+        points, ``post`` built by :func:`gp.append` with :meth:`kernel_matmul`."""
+        res, var = whitened_predict(post, self.kernel_matmul(feats, self.feature_fn(x_test)),
+                                    jnp.full((x_test.shape[0],), self.outputscale()))
+        return self._reward_units(self.mean_fn(x_test) + res, var)
+
+    def kernel_matmul(self, fa, fb):
+        """:meth:`kernel` as a matmul (:func:`gp.rbf_matmul`), for the online posterior's many candidates."""
+        return rbf_matmul(fa, fb, jax.nn.softplus(self.raw_lengthscale), self.outputscale())
+
+    def _reward_units(self, mean, var):
+        """Standardised latent mean and variance -> predictive mean and std (with noise) of the reward."""
+        return mean * self.t_std + self.t_mean, jnp.sqrt(var + self.noise()) * self.t_std
 
 
 # ---------------------------------------------------------------------------------------
@@ -283,17 +300,25 @@ def make_fpacoh_train(cfg: FPACOHConfig) -> Callable:
 @struct.dataclass
 class FPACOHState:
     trial: jax.Array  # () int32
-    x: jax.Array  # (N, G) standardised gains of the valid observations
-    t: jax.Array  # (N,) standardised rewards
-    mask: jax.Array  # (N,) bool
+    feats: jax.Array  # (N, F) kernel features of the valid observations' standardised gains
+    post: Whitened  # the GP posterior on them (N slots, filled in order)
     n_obs: jax.Array  # ()
     previous: jax.Array  # (K, G)
     previous_valid: jax.Array  # (K,)
     n_previous: jax.Array  # ()
 
+    @property
+    def mask(self):
+        """(N,) bool: the slots that hold an observation."""
+        return self.post.mask
+
 
 @struct.dataclass
 class FPACOHAdapter:
+    """The posterior grows by one point per valid observation (:func:`gp.append`, O(N^2)); a
+    proposal is one (N, N) x (N, K) matmul over the candidates.  The first ``n_trials`` valid
+    observations are kept (the evaluation loop runs exactly ``n_trials`` trials)."""
+
     model: FPACOHModel
     beta0: jax.Array
     beta_step: jax.Array
@@ -303,16 +328,17 @@ class FPACOHAdapter:
 
     def init(self, context: Context, key=None) -> FPACOHState:
         del context, key
-        G, N, K = self.model.config.gain_dim, self.n_trials, self.search.n_previous
-        return FPACOHState(trial=jnp.zeros((), jnp.int32), x=jnp.zeros((N, G)), t=jnp.zeros((N,)),
-                           mask=jnp.zeros((N,), bool), n_obs=jnp.zeros((), jnp.int32), previous=jnp.zeros((K, G)),
-                           previous_valid=jnp.zeros((K,), bool), n_previous=jnp.zeros((), jnp.int32))
+        cfg, N, K = self.model.config, self.n_trials, self.search.n_previous
+        return FPACOHState(trial=jnp.zeros((), jnp.int32), feats=jnp.zeros((N, cfg.feature_dim)),
+                           post=whitened_empty(N), n_obs=jnp.zeros((), jnp.int32),
+                           previous=jnp.zeros((K, cfg.gain_dim)), previous_valid=jnp.zeros((K,), bool),
+                           n_previous=jnp.zeros((), jnp.int32))
 
     def propose(self, state: FPACOHState, context: Context, key):
         del context
         pts, valid = candidates(key, self.model.config.gain_dim, state.previous,
                                 state.previous_valid & self.guaranteed, self.search)
-        mean, std = self.model.posterior_predict(state.x, state.t, state.mask, self.model.standardise(pts))
+        mean, std = self.model.whitened_predict(state.feats, state.post, self.model.standardise(pts))
         beta = self.beta0 + self.beta_step * state.trial.astype(jnp.float32)
         score = jnp.where(valid & jnp.isfinite(mean + std), mean + beta * std, -jnp.inf)
         best = jnp.argmax(score)
@@ -320,18 +346,22 @@ class FPACOHAdapter:
 
     def observe(self, state: FPACOHState, gains_unit, metrics_raw, valid, key) -> FPACOHState:
         del key
+        m = self.model
         g_ok = gains_ok(gains_unit)
         g = jnp.where(g_ok, jnp.clip(gains_unit, 0.0, 1.0), 0.5)
-        t = self.model.target(metrics_raw)
-        ok = jnp.asarray(valid, bool) & g_ok & jnp.isfinite(t)
-        slot = state.n_obs % self.n_trials
+        t = m.target(metrics_raw)
+        ok = jnp.asarray(valid, bool) & g_ok & jnp.isfinite(t) & (state.n_obs < self.n_trials)
+        xn = m.standardise(g)[None]
+        f = m.feature_fn(xn)
+        slot = jnp.minimum(state.n_obs, self.n_trials - 1)
+        post = append(state.post, slot, m.kernel_matmul(state.feats, f)[:, 0], m.outputscale(),
+                      t - m.mean_fn(xn)[0], m.noise(), ok)
         previous, previous_valid, n_previous = ring_push(state.previous, state.previous_valid, state.n_previous,
                                                          g, g_ok)
         return state.replace(
             trial=state.trial + 1,
-            x=state.x.at[slot].set(jnp.where(ok, self.model.standardise(g), state.x[slot])),
-            t=state.t.at[slot].set(jnp.where(ok, t, state.t[slot])),
-            mask=state.mask.at[slot].set(state.mask[slot] | ok),
+            feats=state.feats.at[slot].set(jnp.where(ok, f[0], state.feats[slot])),
+            post=post,
             n_obs=state.n_obs + ok.astype(jnp.int32),
             previous=previous, previous_valid=previous_valid, n_previous=n_previous)
 

@@ -39,6 +39,14 @@ def rbf(x1, x2, lengthscale, outputscale):
     return outputscale * jnp.exp(-0.5 * _scaled_sqdist(x1, x2, lengthscale))
 
 
+def rbf_matmul(x1, x2, lengthscale, outputscale):
+    """:func:`rbf` through ``|a|^2 + |b|^2 - 2 a.b`` (a, b the inputs over the lengthscales): one matmul and
+    no (N, K, D) intermediate, which XLA's CPU fusions evaluate slowly for large K.  Equal up to rounding."""
+    a, b = x1 / lengthscale, x2 / lengthscale
+    d2 = jnp.sum(a**2, -1)[:, None] + jnp.sum(b**2, -1)[None, :] - 2.0 * a @ b.T
+    return outputscale * jnp.exp(-0.5 * jnp.maximum(d2, 0.0))
+
+
 def matern52(x1, x2, lengthscale, outputscale):
     """outputscale * (1 + sqrt5 r + 5 r^2 / 3) exp(-sqrt5 r),  r = |(x1 - x2) / lengthscale|."""
     d2 = _scaled_sqdist(x1, x2, lengthscale)
@@ -112,6 +120,46 @@ def predict(post: Posterior, K_cross, k_diag):
     v = solve_triangular(post.chol, Kc, lower=True)
     var = k_diag - jnp.sum(v**2, 0)
     return mean, jnp.maximum(var, 1e-12)
+
+
+class Whitened(NamedTuple):
+    """The masked posterior as a whitening: ``white`` W (N, N) with ``W^T W = (K + noise I)^-1`` on the
+    valid rows and columns (the inverse Cholesky factor, for data appended in slot order) and the
+    identity on padded ones, ``w = W r`` (N,).  Built one point at a time by :func:`append` (O(N^2) each);
+    a prediction is one matmul (:func:`whitened_predict`)."""
+
+    white: jax.Array
+    w: jax.Array
+    mask: jax.Array
+
+
+def whitened_empty(n: int) -> Whitened:
+    """No data yet: N padded slots."""
+    return Whitened(jnp.eye(n), jnp.zeros((n,)), jnp.zeros((n,), bool))
+
+
+def append(post: Whitened, slot, k_new, k_self, residual, noise, ok) -> Whitened:
+    """Add one point in the padded ``slot`` when ``ok`` (else ``post`` unchanged).
+
+    ``k_new`` (N,) = k(x_train, x_new) (padded rows are ignored), ``k_self`` () = k(x_new, x_new),
+    ``residual`` () = y_new - m(x_new).  The bordered inverse factor: with ``l = W k`` and
+    ``d^2 = k_self + noise - |l|^2`` (clipped below at ``noise``, its exact lower bound), the new row of W
+    is ``(e_slot - l^T W) / d`` and ``w_slot = (residual - l . w) / d``.
+    """
+    l = post.white @ jnp.where(post.mask, k_new, 0.0)
+    d = jnp.sqrt(jnp.maximum(k_self + noise - l @ l, noise))
+    e = jnp.zeros_like(post.w).at[slot].set(1.0)
+    row = (e - l @ post.white) / d
+    ok = ok & ~post.mask[slot]
+    return Whitened(post.white.at[slot].set(jnp.where(ok, row, post.white[slot])),
+                    post.w.at[slot].set(jnp.where(ok, (residual - l @ post.w) / d, post.w[slot])),
+                    post.mask.at[slot].set(post.mask[slot] | ok))
+
+
+def whitened_predict(post: Whitened, K_cross, k_diag):
+    """As :func:`predict`: posterior mean residual (K,) and latent variance (K,) at test points."""
+    v = post.white @ jnp.where(post.mask[:, None], K_cross, 0.0)
+    return v.T @ post.w, jnp.maximum(k_diag - jnp.sum(v**2, 0), 1e-12)
 
 
 def log_marginal(K, residual, noise, mask):

@@ -7,8 +7,9 @@ the JSON records the devices, the backend and the sizes used.  An entry that fai
 in the table and the JSON and makes the exit status 1; the others still run.
 
 Targets (2-core CPU): a 1500-task phase-2 epoch < 2 s, one adapt_gains call with 10,000
-candidates < 5 ms, 1,024 robots x 2,048 candidates < 0.5 s, the race car's 1500 x 64 dataset
-< 120 s.
+candidates < 5 ms, 1,024 robots x 2,048 candidates < 0.5 s (``_shared``: the same with one
+uniform candidate set for all robots, ``SearchConfig.shared_candidates``), the race car's
+1500 x 64 dataset < 120 s.
 """
 from __future__ import annotations
 
@@ -151,15 +152,16 @@ def bench_adapt(name: str) -> dict:
         out[f"{name}.adapt_gains_{n}_ms"] = 1e3 * t
         out[f"{name}.adapt_gains_{n}_compile_s"] = first - t
     n_robots = sizes()["robots"]
-    cfg = occam_jax.AdaptConfig(search=SearchConfig(n_samples=2048))
-    state = occam_jax.init_adapt_state(model, config=cfg)
-    states = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_robots,) + x.shape), state)
     obss = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_robots,) + x.shape), obs)
     keys = jax.random.split(jax.random.PRNGKey(1), n_robots)
-    batched = jax.jit(jax.vmap(lambda s, o, k: occam_jax.adapt_gains(model, s, o, k, cfg)[0]))
-    first, t = timeit(lambda: batched(states, obss, keys), repeats=3)
-    out[f"{name}.adapt_{n_robots}x2048_s"] = t
-    out[f"{name}.adapt_{n_robots}_robots_per_s"] = n_robots / t
+    for tag, shared in (("", False), ("_shared", True)):  # shared: one uniform candidate set for all robots
+        cfg = occam_jax.AdaptConfig(search=SearchConfig(n_samples=2048, shared_candidates=shared))
+        state = occam_jax.init_adapt_state(model, config=cfg)
+        states = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_robots,) + x.shape), state)
+        batched = jax.jit(jax.vmap(lambda s, o, k: occam_jax.adapt_gains(model, s, o, k, cfg)[0]))
+        first, t = timeit(lambda: batched(states, obss, keys), repeats=3)
+        out[f"{name}.adapt_{n_robots}x2048{tag}_s"] = t
+        out[f"{name}.adapt_{n_robots}{tag}_robots_per_s"] = n_robots / t
     return out
 
 

@@ -10,6 +10,11 @@ works under ``jax.vmap`` (batch ``state``, ``observation`` and ``key``; share ``
 inside ``jax.lax.scan``; the beta schedule and survival settings of ``config.search`` are traced,
 so changing them does not recompile.
 
+Fleets.  ``SearchConfig(shared_candidates=True)`` lets every robot of one vmapped call search the
+same uniform candidates (those of the batch's first key) besides its own previous optima; for a
+model without task features or history the basis network then evaluates them once per call
+instead of once per robot (1,024 Branin robots: about 4x faster on a 2-core CPU).
+
 Safe mode (robots).  ``AdaptConfig(search=SearchConfig(min_survival=..., survival_kappa=...,
 trust_radius=...))`` turns on the chance constraint on the predicted survival probability and the
 safe set around gains that already ran without a crash (``occam_jax.search``); the robots'

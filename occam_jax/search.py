@@ -22,6 +22,13 @@ Candidates are ``n_samples`` uniform draws plus the previous optima and jittered
 (a fixed-size ring buffer keeps shapes static).  Optionally the best ``refine_top_k`` candidates
 are refined by projected gradient ascent on the same score through the differentiable model.
 
+Shared candidates (``shared_candidates``): under ``jax.vmap`` every robot of the batch draws the
+uniform candidates from the first robot's key (its own previous optima and jitter stay its own;
+the safe set, which samples around each robot's own gains, is off in this mode).
+Where the basis does not depend on the robot (no task features, no history), the basis network
+then evaluates them once for the whole batch instead of once per robot; the uniform block and the
+robot's own block are scored separately for that reason.  Unbatched, the option changes nothing.
+
 The numbers that a sensitivity grid varies (``beta0``, ``beta_step``, ``survival_weight``,
 ``min_survival``, ``survival_kappa``) travel as traced arrays (:class:`SearchHyper`), so one
 compiled program serves a whole grid; the sizes stay static (:class:`SearchConfig`).
@@ -56,15 +63,20 @@ class SearchConfig:
     min_survival: float = 0.0  # safe mode: chance-constraint threshold on P(survive); 0 = off
     survival_kappa: float = 0.0  # safe mode: posterior stds subtracted from P(survive)
     trust_radius: float = 1.0  # safe set: uniform candidates within this L-inf radius of gains run safely; 1 = off
+    shared_candidates: bool = False  # under vmap: the batch's first key draws everyone's uniform candidates
+    score_chunk: int = 256  # uniform candidates scored per step of a loop (0 = all at once)
 
     def __post_init__(self):
-        if self.n_samples < 1 or self.n_previous < 1:
-            raise ValueError(f"SearchConfig needs n_samples >= 1 and n_previous >= 1, got {self.n_samples}, "
-                             f"{self.n_previous}")
+        if self.n_samples < 1 or self.n_previous < 1 or self.score_chunk < 0:
+            raise ValueError(f"SearchConfig needs n_samples >= 1, n_previous >= 1 and score_chunk >= 0, got "
+                             f"{self.n_samples}, {self.n_previous}, {self.score_chunk}")
         if not 0.0 <= self.min_survival <= 1.0:
             raise ValueError(f"min_survival must lie in [0, 1], got {self.min_survival}")
         if not 0.0 < self.trust_radius <= 1.0:
             raise ValueError(f"trust_radius must lie in (0, 1], got {self.trust_radius}")
+        if self.shared_candidates and self.trust_radius < 1.0:
+            raise ValueError("shared_candidates draws plain uniform candidates; the safe set (trust_radius < 1) "
+                             "draws them around each robot's own safe gains")
 
     @property
     def safe_mode(self) -> bool:
@@ -131,10 +143,16 @@ def objective_weights(model: OccamModel, survival_weight):
 
 
 def _moments(phi, belief: Belief, c):
-    """Mean and std of c . y for Phi (N, B, M): ((N,), (N,))."""
-    v = phi @ c.astype(phi.dtype)  # (N, B)
-    mean = v @ belief.mean
-    var = jnp.einsum("nb,bc,nc->n", v, belief.cov, v)
+    """Mean and std of c . y for Phi (N, B, M): ((N,), (N,)).
+
+    The contractions over the tiny B and M axes are written out as scalar-weighted sums, so XLA
+    fuses them into one loop over the candidates (a batched dot per robot costs ~10x more).
+    """
+    n_bases, n_metrics = phi.shape[-2:]
+    c = c.astype(phi.dtype)
+    v = [sum(phi[:, b, m] * c[m] for m in range(n_metrics)) for b in range(n_bases)]  # B x (N,)
+    mean = sum(v[b] * belief.mean[b] for b in range(n_bases))
+    var = sum(v[b] * sum(belief.cov[b, k] * v[k] for k in range(n_bases)) for b in range(n_bases))
     return mean, jnp.sqrt(jnp.maximum(var, 0.0) + 1e-12)
 
 
@@ -169,6 +187,28 @@ def _score(model, belief, task, latent, beta, gains_unit, hyper: SearchHyper):
     return o_mean + beta * o_std, mean, std, p_low, p
 
 
+def _score_chunked(model, belief, task, latent, beta, gains_unit, hyper: SearchHyper, chunk: int):
+    """``_score`` of (N, G) candidates in a loop over blocks of ``chunk`` rows (the rest scored at once).
+
+    Under vmap over many robots a block's network activations stay in cache, where scoring all
+    candidates at once streams them through memory layer by layer (about 1.5x slower on a CPU).
+    """
+    n = gains_unit.shape[0]
+    n_blocks = n // chunk if chunk else 0
+    if n_blocks < 2:
+        return _score(model, belief, task, latent, beta, gains_unit, hyper)
+
+    def block(i):
+        pts = jax.lax.dynamic_slice_in_dim(gains_unit, i * chunk, chunk)
+        return _score(model, belief, task, latent, beta, pts, hyper)
+
+    out = [o.reshape(-1) for o in jax.lax.map(block, jnp.arange(n_blocks))]
+    if n_blocks * chunk < n:
+        rest = _score(model, belief, task, latent, beta, gains_unit[n_blocks * chunk:], hyper)
+        out = [jnp.concatenate([o, r]) for o, r in zip(out, rest)]
+    return tuple(out)
+
+
 def safe_samples(key, n: int, anchors, anchor_ok, radius):
     """``n`` points (n, G): each uniform in the L-inf ball of ``radius`` around a random valid anchor
     (anchors (K, G), anchor_ok (K,)), clipped to [0, 1]; uniform in the box when no anchor is valid."""
@@ -180,21 +220,57 @@ def safe_samples(key, n: int, anchors, anchor_ok, radius):
     return jnp.where(jnp.any(anchor_ok) & (radius < 1.0), local, u)
 
 
-def candidates(key, gain_dim: int, previous, previous_valid, cfg: SearchConfig, safe_anchors=None, safe_ok=None,
-               radius=1.0):
-    """Uniform (or safe-set) samples + previous optima + jittered copies: ((N, G), valid (N,))."""
+@jax.custom_batching.custom_vmap
+def share_first(key):
+    """``key`` itself; under ``jax.vmap`` the first batch element's key, unbatched (one for every robot)."""
+    return key
+
+
+@share_first.def_vmap
+def _share_first_vmap(axis_size, in_batched, key):
+    del axis_size
+    return (key[0] if in_batched[0] else key), False
+
+
+def candidate_blocks(key, gain_dim: int, previous, previous_valid, cfg: SearchConfig, safe_anchors=None,
+                     safe_ok=None, radius=1.0):
+    """The candidates in two blocks: uniform (or safe-set) samples (S, G) and the previous optima
+    followed by their jittered copies (K (1 + J), G) with their validity (K (1 + J),)."""
     k_u, k_j = jax.random.split(key)
-    if safe_anchors is None:
+    if cfg.shared_candidates:
+        uniform = jax.random.uniform(share_first(k_u), (cfg.n_samples, gain_dim))
+    elif safe_anchors is None:
         uniform = jax.random.uniform(k_u, (cfg.n_samples, gain_dim))
     else:
         uniform = safe_samples(k_u, cfg.n_samples, safe_anchors, safe_ok, radius)
     jitter = previous[:, None, :] + cfg.jitter_std * jax.random.normal(k_j, (cfg.n_previous, cfg.n_jitter, gain_dim))
     jitter = jnp.clip(jitter, 0.0, 1.0).reshape(-1, gain_dim)
-    pts = jnp.concatenate([uniform, previous, jitter], 0)
-    valid = jnp.concatenate(
-        [jnp.ones(cfg.n_samples, bool), previous_valid, jnp.repeat(previous_valid, cfg.n_jitter)], 0
-    )
-    return pts, valid
+    local = jnp.concatenate([previous, jitter], 0)
+    return uniform, local, jnp.concatenate([previous_valid, jnp.repeat(previous_valid, cfg.n_jitter)], 0)
+
+
+def candidates(key, gain_dim: int, previous, previous_valid, cfg: SearchConfig, safe_anchors=None, safe_ok=None,
+               radius=1.0):
+    """Uniform (or safe-set) samples + previous optima + jittered copies: ((N, G), valid (N,))."""
+    uniform, local, local_valid = candidate_blocks(key, gain_dim, previous, previous_valid, cfg, safe_anchors,
+                                                   safe_ok, radius)
+    return (jnp.concatenate([uniform, local], 0),
+            jnp.concatenate([jnp.ones(cfg.n_samples, bool), local_valid], 0))
+
+
+def take_rows(blocks, idx):
+    """Rows ``idx`` (...,) of the concatenation of ``blocks`` (each (N_i, G)), without building it."""
+    out, start = blocks[0][jnp.clip(idx, 0, blocks[0].shape[0] - 1)], blocks[0].shape[0]
+    for block in blocks[1:]:
+        n = block.shape[0]
+        out = jnp.where((idx >= start)[..., None], block[jnp.clip(idx - start, 0, n - 1)], out)
+        start += n
+    return out
+
+
+def _unbatched_if_empty(x):
+    """A zero-size context part as a fresh constant, so that under vmap it does not batch the network."""
+    return jnp.zeros(x.shape, x.dtype) if x.size == 0 else x
 
 
 def refine(model, belief, task, latent, beta, starts, cfg: SearchConfig, hyper: SearchHyper):
@@ -241,22 +317,27 @@ def search(model: OccamModel, belief: Belief, task, latent, previous, previous_v
     without a crash (the chance constraint's fallback).
     """
     hyper = cfg.hyper() if hyper is None else hyper
-    pts, valid = candidates(key, model.config.gain_dim, previous, previous_valid, cfg, safe_anchors, safe_ok,
-                            hyper.trust_radius)
-    score, mean, std, p_low, p = _score(model, belief, task, latent, beta, pts, hyper)
+    task, latent = _unbatched_if_empty(task), _unbatched_if_empty(latent)
+    uniform, local, local_valid = candidate_blocks(key, model.config.gain_dim, previous, previous_valid, cfg,
+                                                   safe_anchors, safe_ok, hyper.trust_radius)
+    blocks = [uniform, local]
+    score, mean, std, p_low, p = (jnp.concatenate(z) for z in zip(
+        _score_chunked(model, belief, task, latent, beta, uniform, hyper, cfg.score_chunk),
+        _score(model, belief, task, latent, beta, local, hyper)))
+    valid = jnp.concatenate([jnp.ones(cfg.n_samples, bool), local_valid])
     known = None
     if previous_safe is not None:
-        known = jnp.zeros(pts.shape[0], bool).at[cfg.n_samples:cfg.n_samples + cfg.n_previous].set(
+        known = jnp.zeros(score.shape[0], bool).at[cfg.n_samples:cfg.n_samples + cfg.n_previous].set(
             previous_safe & previous_valid)
     if cfg.refine_top_k > 0:
         _, top = jax.lax.top_k(jnp.where(valid, score, -jnp.inf), cfg.refine_top_k)
-        refined = refine(model, belief, task, latent, beta, pts[top], cfg, hyper)
+        refined = refine(model, belief, task, latent, beta, take_rows(blocks, top), cfg, hyper)
         extra = _score(model, belief, task, latent, beta, refined, hyper)
-        pts = jnp.concatenate([pts, refined])
+        blocks.append(refined)
         valid = jnp.concatenate([valid, jnp.ones(cfg.refine_top_k, bool)])
         score, mean, std, p_low, p = (jnp.concatenate(z) for z in zip((score, mean, std, p_low, p), extra))
         if known is not None:
             known = jnp.concatenate([known, jnp.zeros(cfg.refine_top_k, bool)])
     best, fallback = select(score, valid, p_low, hyper.min_survival, known)
-    return pts[best], AdaptInfo(score[best], mean[best], std[best], jnp.asarray(beta, jnp.float32), p[best],
-                                 fallback)
+    return take_rows(blocks, best), AdaptInfo(score[best], mean[best], std[best], jnp.asarray(beta, jnp.float32),
+                                              p[best], fallback)

@@ -238,3 +238,49 @@ def test_paper_is_the_search_with_the_safe_mode_off():
     safe = SearchConfig(min_survival=0.8, survival_kappa=1.0, trust_radius=0.2, survival_weight=3.0, beta0=-0.5)
     assert safe.safe_mode and not safe.paper().safe_mode
     assert safe.paper() == SearchConfig(survival_weight=3.0, beta0=-0.5)
+
+
+def _brute_force(model, belief, pts, valid, beta):
+    """The best valid candidate by the score formula written out in numpy (no survival terms)."""
+    phi = np.asarray(model.phi_unit(pts, jnp.zeros(0), jnp.zeros(0)), np.float64)
+    v = phi @ np.asarray(model.config.cost_weights)  # (N, B)
+    score = v @ np.asarray(belief.mean) + beta * np.sqrt(np.einsum("nb,bc,nc->n", v, np.asarray(belief.cov), v))
+    return np.asarray(pts)[np.argmax(np.where(np.asarray(valid), score, -np.inf))]
+
+
+def test_shared_candidates_give_every_robot_the_first_robots_uniform_draws():
+    """Under vmap robot i searches robot 0's uniform candidates plus its own previous optima and jitter."""
+    model = _model(survival_metric=None)
+    cfg = SearchConfig(n_samples=96, n_previous=4, n_jitter=2, shared_candidates=True, score_chunk=32)
+    n = 3
+    beliefs = jax.vmap(_belief)(jax.random.split(jax.random.PRNGKey(10), n))
+    prev = jax.random.uniform(jax.random.PRNGKey(11), (n, 4, G))
+    prev_ok = jnp.asarray([[True, False, True, False]] * n)
+    keys = jax.random.split(jax.random.PRNGKey(12), n)
+    run = jax.vmap(lambda b, p, ok, k: search(model, b, jnp.zeros(0), jnp.zeros(0), p, ok, 0.5, k, cfg)[0])
+    gains = run(beliefs, prev, prev_ok, keys)
+    unshared = dataclasses.replace(cfg, shared_candidates=False)
+    first_uniform = candidates(keys[0], G, prev[0], prev_ok[0], unshared)[0][:96]
+    for i in range(n):
+        own, valid = candidates(keys[i], G, prev[i], prev_ok[i], unshared)
+        pts = jnp.concatenate([first_uniform, own[96:]])
+        belief = jax.tree.map(lambda x: x[i], beliefs)
+        np.testing.assert_allclose(gains[i], _brute_force(model, belief, pts, valid, 0.5), atol=1e-6)
+        # one robot alone: sharing changes nothing
+        alone = search(model, belief, jnp.zeros(0), jnp.zeros(0), prev[i], prev_ok[i], 0.5, keys[i], cfg)[0]
+        np.testing.assert_allclose(alone, _brute_force(model, belief, own, valid, 0.5), atol=1e-6)
+
+
+def test_scoring_in_blocks_matches_scoring_at_once():
+    model, belief = _model(), _belief(jax.random.PRNGKey(13))
+    prev, prev_ok = jax.random.uniform(jax.random.PRNGKey(14), (4, G)), jnp.ones(4, bool)
+    outs = [search(model, belief, jnp.zeros(0), jnp.zeros(0), prev, prev_ok, 0.5, jax.random.PRNGKey(15),
+                   SearchConfig(n_samples=100, n_previous=4, survival_weight=1.0, score_chunk=c)) for c in (0, 16)]
+    np.testing.assert_allclose(outs[0][0], outs[1][0], atol=1e-6)
+    for a, b in zip(outs[0][1][:5], outs[1][1][:5]):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_shared_candidates_exclude_the_safe_set():
+    with pytest.raises(ValueError, match="safe set"):
+        SearchConfig(shared_candidates=True, trust_radius=0.5)

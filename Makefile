@@ -7,6 +7,10 @@ export OPENBLAS_NUM_THREADS ?= 1
 # N_TASKS=1500 runs a dataset size other than the config's (results/<system>_<N>tasks/)
 # SEEDS=5 trains (and evaluates) five training seeds in one compiled program
 RUN_OPTS := $(if $(N_TASKS),--n-tasks $(N_TASKS)) $(if $(SEEDS),--seeds $(SEEDS))
+# training gets one JAX CPU device per core and splits its seeds over them (no effect on a GPU);
+# CPU_DEVICES=1 trains on one.  Every other target and the tests run on JAX's one CPU device.
+CPU_DEVICES ?= $(shell nproc 2>/dev/null || echo 1)
+DEVICES_ENV := XLA_FLAGS="--xla_force_host_platform_device_count=$(CPU_DEVICES) $(XLA_FLAGS)"
 
 .PHONY: venv dataset train train-nll baselines paper eval all smoke test test-slow test-dist bench report sweep clean
 
@@ -22,10 +26,10 @@ dataset: $(STAMP)
 	$(PY) -m experiments.run dataset --system $(SYSTEM) $(RUN_OPTS)
 
 train: $(STAMP)
-	$(PY) -m experiments.run train --system $(SYSTEM) $(RUN_OPTS)
+	$(DEVICES_ENV) $(PY) -m experiments.run train --system $(SYSTEM) $(RUN_OPTS)
 
 train-nll: $(STAMP)
-	$(PY) -m experiments.run train-nll --system $(SYSTEM) $(RUN_OPTS)
+	$(DEVICES_ENV) $(PY) -m experiments.run train-nll --system $(SYSTEM) $(RUN_OPTS)
 
 eval: $(STAMP)
 	$(PY) -m experiments.run eval --system $(SYSTEM) $(RUN_OPTS)

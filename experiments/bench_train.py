@@ -3,7 +3,7 @@
 ``python -m experiments.bench_train --system branin racecar`` prints, per system, the seconds of
 one training run (compile excluded: the median of ``repeats`` calls after the first) for 1 and
 for S seeds, and their ratio (target: 5 seeds in at most 2.5x the time of one).  The programs
-timed are those ``fit_seeds`` runs (``jax.vmap(trainer.train)``), on the system's training config
+timed are those ``fit_seeds`` runs (without checkpoints), on the system's training config
 with every phase's epochs scaled by ``epoch_scale`` (the two phases keep their proportion, so the
 ratio is that of a full run; an epoch's cost does not depend on its index).  Robots train on a
 small generated dataset: the cost of one Adam step does not depend on the number of tasks, so
@@ -16,6 +16,8 @@ import dataclasses
 import json
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,7 +29,7 @@ import numpy as np
 from experiments.configs import get_config
 from occam_jax import dataset
 from occam_jax.model import ModelConfig
-from occam_jax.train import make_train, n_validation_tasks
+from occam_jax.train import fit_seeds, n_validation_tasks
 from sims import get_system
 
 # dataset sizes (tasks, points per task) used for timing when none are given
@@ -60,15 +62,22 @@ def _time(fn, repeats: int) -> tuple[float, float]:
 
 
 def seed_ratio(system_name: str, n_seeds: int = 5, n_tasks: int | None = None, points_per_task: int | None = None,
-               epoch_scale: float = 0.1, repeats: int = 2, data_dir=None, progress: bool = False) -> dict:
+               epoch_scale: float = 0.1, repeats: int = 2, data_dir=None, progress: bool = False,
+               cpu_devices: int | None = None) -> dict:
     """Wall time of training ``n_seeds`` seeds in one vmapped program vs one seed, on ``system_name``.
 
-    Returns a dict: sizes, epochs, ``t1_s`` / ``tS_s`` (median run time, compile excluded),
-    ``t1_first_s`` / ``tS_first_s`` (first call, compile included), ``ratio`` = tS_s / t1_s,
-    ``ratio_first`` (the same with compile) and ``target`` 2.5.
+    On a CPU the run uses ``cpu_devices`` JAX devices (default: one per core, as ``make train``);
+    when that differs from this process's count it runs in a subprocess started with
+    ``XLA_FLAGS=--xla_force_host_platform_device_count``.  Returns a dict: sizes, epochs,
+    devices, ``t1_s`` / ``tS_s`` (median run time, compile excluded), ``t1_first_s`` /
+    ``tS_first_s`` (first call, compile included), ``ratio`` = tS_s / t1_s, ``ratio_first``
+    (the same with compile) and ``target`` 2.5.
     """
     if n_seeds < 2:
         raise ValueError(f"n_seeds must be >= 2 to compare with one seed, got {n_seeds}")
+    want = cpu_devices or os.cpu_count() or 1
+    if jax.default_backend() == "cpu" and want != jax.device_count():
+        return _in_subprocess(system_name, n_seeds, n_tasks, epoch_scale, want)
     default = SIZES.get(system_name, ROBOT_SIZE)
     n_tasks, points = n_tasks or default[0], points_per_task or default[1]
     cfg = get_config(system_name)
@@ -77,15 +86,25 @@ def seed_ratio(system_name: str, n_seeds: int = 5, n_tasks: int | None = None, p
     p1, p2 = (max(1, round(e * epoch_scale)) for e in (cfg.train.phase1_epochs, cfg.train.phase2_epochs))
     tcfg = dataclasses.replace(cfg.train, phase1_epochs=p1, phase2_epochs=p2)
     n_train = n_tasks - n_validation_tasks(n_tasks, tcfg.val_fraction)
-    trainer = make_train(tcfg, ModelConfig.for_system(system, **cfg.model_sizes()), system)
-    train = jax.vmap(trainer.train, in_axes=(0, None))  # what fit_seeds runs, without checkpoint I/O
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in range(n_seeds)])
-    t1_first, t1 = _time(lambda: train(keys[:1], raw), repeats)
-    tS_first, tS = _time(lambda: train(keys, raw), repeats)
+    mcfg = ModelConfig.for_system(system, **cfg.model_sizes())
+    train = lambda seeds: fit_seeds(system, mcfg, tcfg, raw, seeds, progress=False)  # noqa: E731  no checkpoint I/O
+    t1_first, t1 = _time(lambda: train([0]), repeats)
+    tS_first, tS = _time(lambda: train(list(range(n_seeds))), repeats)
     return dict(system=system_name, n_seeds=n_seeds, n_tasks=n_tasks, points_per_task=points,
                 epochs=[p1, p2], steps_per_epoch=n_train // min(tcfg.tasks_per_step, n_train),
-                t1_s=t1, tS_s=tS, t1_first_s=t1_first, tS_first_s=tS_first, ratio=tS / t1,
-                ratio_first=tS_first / t1_first, target=2.5)
+                devices=jax.device_count(), t1_s=t1, tS_s=tS, t1_first_s=t1_first, tS_first_s=tS_first,
+                ratio=tS / t1, ratio_first=tS_first / t1_first, target=2.5)
+
+
+def _in_subprocess(system_name: str, n_seeds: int, n_tasks: int | None, epoch_scale: float, devices: int) -> dict:
+    """``seed_ratio`` run by ``python -m experiments.bench_train`` on ``devices`` forced CPU devices."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "ratio.json"
+        cmd = [sys.executable, "-m", "experiments.bench_train", "--system", system_name, "--seeds", str(n_seeds),
+               "--epoch-scale", str(epoch_scale), "--out", str(out)] + (["--n-tasks", str(n_tasks)] if n_tasks else [])
+        flags = f"--xla_force_host_platform_device_count={devices} {os.environ.get('XLA_FLAGS', '')}"
+        subprocess.run(cmd, check=True, env=dict(os.environ, XLA_FLAGS=flags.strip()))
+        return json.loads(out.read_text())[0]
 
 
 def main(argv=None) -> int:
@@ -95,15 +114,17 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--n-tasks", type=int, default=None)
     ap.add_argument("--epoch-scale", type=float, default=0.1)
+    ap.add_argument("--cpu-devices", type=int, default=None, help="JAX CPU devices (default: one per core)")
     ap.add_argument("--out", default=None, help="also write the results as JSON here")
     args = ap.parse_args(argv)
     rows = []
     for name in args.system:
-        r = seed_ratio(name, args.seeds, n_tasks=args.n_tasks, epoch_scale=args.epoch_scale)
+        r = seed_ratio(name, args.seeds, n_tasks=args.n_tasks, epoch_scale=args.epoch_scale,
+                       cpu_devices=args.cpu_devices)
         r.update(machine=f"{platform.machine()} cores={os.cpu_count()} backend={jax.default_backend()}",
                  load_average=f"{os.getloadavg()[0]:.2f}")
         rows.append(r)
-        print(f"{name:10s} {r['n_tasks']}x{r['points_per_task']} epochs {r['epochs']}: 1 seed {r['t1_s']:.2f} s, "
+        print(f"{name:10s} {r['n_tasks']}x{r['points_per_task']} epochs {r['epochs']}, {r['devices']} device(s): 1 seed {r['t1_s']:.2f} s, "
               f"{r['n_seeds']} seeds {r['tS_s']:.2f} s, ratio {r['ratio']:.2f} (target <= {r['target']}); "
               f"with compile {r['t1_first_s']:.1f} / {r['tS_first_s']:.1f} s")
     if args.out:

@@ -79,7 +79,7 @@ def stage_train(cfg: ExperimentConfig, root: Path, progress: bool = True, phase2
     trained = fit_seeds(system, mcfg, tcfg, data, list(cfg.train_seeds), root / f"train{suffix}", fp,
                         progress=progress)
     outs = []
-    for seed, (final, phase1, log) in zip(cfg.train_seeds, trained):
+    for seed, (final, phase1, log) in zip(cfg.train_seeds, trained if distributed.is_main() else ()):
         extra = dict(system=system.name, train=dataclasses.asdict(tcfg), seed=seed, log=log)
         outs.append(checkpoint.save_model(model_dir(root, seed, f"model{suffix}"), final, extra, fingerprint=fp))
         if suffix == "":
@@ -89,7 +89,9 @@ def stage_train(cfg: ExperimentConfig, root: Path, progress: bool = True, phase2
         last = log[-1]
         print(f"[train] {system.name} ({tcfg.phase2_loss}) seed {seed}: val filter MSE {last['filter_mse']:.4f}, "
               f"unseen {last['filter_unseen_mse']:.4f} -> {outs[-1]}")
-    print(f"[train] {len(outs)} seed(s) in {time.time() - t0:.1f} s")
+    distributed.barrier("experiments.run.train")  # every process trained its seeds; process 0 wrote them
+    if distributed.is_main():
+        print(f"[train] {len(outs)} seed(s) in {time.time() - t0:.1f} s")
     return outs
 
 
@@ -330,6 +332,10 @@ STAGES = {
 }
 
 
+# stages that split their work over the processes of a jax.distributed run (process 0 writes)
+MULTI_PROCESS_STAGES = ("dataset", "train", "train-nll", "eval", "all")
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -389,9 +395,9 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    if multi and args.stage not in ("dataset", "eval"):
-        print(f"error: `{args.stage}` runs in one process; only `dataset` and `eval` shard over several "
-              "(train with one process, then evaluate with many)", file=sys.stderr)
+    if multi and args.stage not in MULTI_PROCESS_STAGES:
+        print(f"error: `{args.stage}` runs in one process; {', '.join(MULTI_PROCESS_STAGES)} shard over several",
+              file=sys.stderr)
         return 2
     folder = args.system if args.n_tasks is None else f"{args.system}_{args.n_tasks}tasks"
     root = Path(args.results) / (folder if args.protocol == "default" else f"{folder}_{args.protocol}")

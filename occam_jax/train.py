@@ -489,28 +489,40 @@ def fit_seeds(system: System, model_cfg: ModelConfig, cfg: TrainConfig, raw: dic
               fingerprint: str = "", progress: bool = True, until_epoch: int | None = None) -> list[tuple]:
     """Train one model per seed (``jax.random.PRNGKey(seed)``), all seeds in one vmapped call per chunk.
 
-    Python loops only over the chunks of ``cfg.checkpoint_every`` epochs; after each, the whole
-    vmapped :class:`TrainState` is saved under ``ckpt_dir`` (if given), tagged with
-    ``fingerprint`` (the caller's hash of config and data) and the setup (configs, seeds).  A
-    later call resumes from the latest checkpoint and gives bit-identical results; a checkpoint
-    from other inputs raises :class:`occam_jax.checkpoint.StaleOutputError`.  ``until_epoch``
-    stops after the last chunk that ends at or before it (a time-boxed run that a later call
-    resumes).  Returns ``[(model, phase1_model, log), ...]`` per seed, ``log`` a list of
-    per-chunk dicts (epoch, phase, train_loss, phase1_mse, filter_mse, filter_unseen_mse).
+    The seed axis is split over every device of every process (``occam_jax.sharding``: padded
+    to a multiple of the device count by repeating the last seed, the copies dropped), the
+    dataset replicated; on one device this is ``jax.vmap(train)``.  Python loops only over the
+    chunks of ``cfg.checkpoint_every`` epochs; after each, the vmapped :class:`TrainState` of
+    the real seeds is gathered and saved under ``ckpt_dir`` (if given), tagged with
+    ``fingerprint`` (the caller's hash of config and data) and the setup (configs, seeds), so a
+    checkpoint does not depend on the device count.  A later call resumes from the latest
+    checkpoint and gives bit-identical results; a checkpoint from other inputs raises
+    :class:`occam_jax.checkpoint.StaleOutputError`.  ``until_epoch`` stops after the last chunk
+    that ends at or before it (a time-boxed run that a later call resumes).  Returns
+    ``[(model, phase1_model, log), ...]`` per seed, ``log`` a list of per-chunk dicts (epoch,
+    phase, train_loss, phase1_mse, filter_mse, filter_unseen_mse); every process gets all seeds.
     """
     from tqdm.auto import tqdm
 
-    from occam_jax import checkpoint
+    from occam_jax import checkpoint, sharding
 
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("fit_seeds needs at least one seed")
+    n = len(seeds)
     trainer = make_train(cfg, model_cfg, system)
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    keys = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
+    if jax.device_count() > 1:
+        place = lambda tree: sharding.shard_leading(tree)[0]  # noqa: E731
+        raw = sharding.replicate(raw_fields(raw))
+    else:  # plain arrays: the very program jax.vmap(trainer.train) compiles
+        place = lambda tree: jax.tree.map(jnp.asarray, tree)  # noqa: E731
+        raw = raw_fields(raw)
     step = jax.vmap(trainer.resume, in_axes=(0, None, None, None))  # the program vmap(train) runs
     meta = dict(fingerprint=fingerprint, setup=setup_fingerprint(cfg, model_cfg, system, seeds), seeds=seeds)
     stop = cfg.total_epochs if until_epoch is None else min(int(until_epoch), cfg.total_epochs)
     manager = checkpoint.TrainingCheckpoints(ckpt_dir) if ckpt_dir is not None else None
+    real = lambda tree: jax.tree.map(lambda x: x[:n], sharding.gather(tree))  # noqa: E731  host, real seeds
     bar = None
     try:
         resuming = manager is not None and manager.latest() is not None
@@ -518,13 +530,13 @@ def fit_seeds(system: System, model_cfg: ModelConfig, cfg: TrainConfig, raw: dic
             found = manager.read_meta()
             for k, v in meta.items():
                 checkpoint.check_fingerprint(manager.directory, found.get(k), v, f"a training checkpoint ({k})")
-        state, data = jax.vmap(trainer.start, in_axes=(0, None), out_axes=(0, None))(keys, raw_fields(raw))
+        state, data = jax.vmap(trainer.start, in_axes=(0, None), out_axes=(0, None))(place(keys), raw)
         done = 0
         if resuming:
-            state, found = manager.restore(state, expect=meta)
-            done = int(found["epoch"])
-        bar = tqdm(total=cfg.total_epochs, initial=done, desc=f"train x{len(seeds)}", unit="epoch",
-                   disable=not progress)
+            host, found = manager.restore(real(state), expect=meta)
+            state, done = place(host), int(found["epoch"])
+        bar = tqdm(total=cfg.total_epochs, initial=done, desc=f"train x{n}", unit="epoch",
+                   disable=not progress or jax.process_index() != 0)
         for chunk in trainer.chunks:
             if chunk.start < done:
                 continue
@@ -533,17 +545,18 @@ def fit_seeds(system: System, model_cfg: ModelConfig, cfg: TrainConfig, raw: dic
             state = step(state, data, jnp.int32(chunk.index), jnp.int32(chunk.index + 1))
             done = chunk.end
             if manager is not None:
-                manager.save(done, state, dict(meta, epoch=done))
+                manager.save(done, real(state), dict(meta, epoch=done))
             bar.update(chunk.n_epochs)
-            bar.set_postfix(phase=chunk.phase, loss=f"{np.asarray(state.log.train_loss)[:, chunk.index].mean():.4f}")
+            loss = real(state.log.train_loss)[:, chunk.index]
+            bar.set_postfix(phase=chunk.phase, loss=f"{loss.mean():.4f}")
     finally:
         if bar is not None:
             bar.close()
         if manager is not None:
             manager.close()
-    host = jax.device_get(trainer.finish(state))
+    host = real(trainer.finish(state))
     out = []
-    for i in range(len(seeds)):
+    for i in range(n):
         model, phase1, log = jax.tree.map(lambda x: jnp.asarray(x[i]), host)
         out.append((model, phase1, log.records(done)))
     return out

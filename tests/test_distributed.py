@@ -101,3 +101,53 @@ def test_launcher_reports_a_failing_process_and_bad_settings(tmp_path):
         else:
             raise AssertionError(f"{kwargs} accepted")
     assert distributed.settings(1, 0, None) == (1, 0, None)
+
+
+TRAIN_SCRIPT = textwrap.dedent("""
+    import sys
+    import jax, numpy as np
+    from occam_jax import dataset
+    from occam_jax.model import ModelConfig
+    from occam_jax.train import TrainConfig, fit_seeds
+    from sims import get_system
+
+    out, interrupt = sys.argv[1], sys.argv[2] == "interrupt"
+    s = get_system("branin")
+    data = dataset.load(dataset.generate(s, out + "/ds", 40, 16, seed=1, chunk_tasks=40, progress=False), s)
+    cfg = TrainConfig(phase1_epochs=2, phase2_epochs=2, checkpoint_every=2, tasks_per_step=4)
+    mcfg = ModelConfig.for_system(s, hidden=(8, 8), n_bases=3)
+    if interrupt:  # stop after phase 1, then resume from the checkpoint
+        fit_seeds(s, mcfg, cfg, data, [0, 1, 2], out + "/ckpt", progress=False, until_epoch=2)
+    res = fit_seeds(s, mcfg, cfg, data, [0, 1, 2], out + "/ckpt", progress=False)
+    leaves = {f"seed{i}_{j}": np.asarray(x) for i, r in enumerate(res) for j, x in enumerate(jax.tree.leaves(r[0]))}
+    np.savez(f"{out}/out_{jax.process_index()}.npz", processes=jax.process_count(), devices=jax.device_count(),
+             **leaves)
+""")
+
+
+@pytest.mark.slow  # three Python processes that each compile training; `make test-dist` runs it
+def test_seed_sharded_training_over_two_processes_matches_two_devices_of_one(tmp_path):
+    """Three seeds, padded to four, two per device: the same per-device program either way."""
+    script = tmp_path / "train.py"
+    script.write_text(TRAIN_SCRIPT)
+
+    def run(name, processes, devices, mode):
+        out = tmp_path / name
+        out.mkdir()
+        env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT,
+                   XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+        cmd = ([sys.executable, str(script), str(out), mode] if processes == 1 else
+               [sys.executable, "-m", "experiments.launch", "-n", str(processes), "--timeout", "300", "--",
+                str(script), str(out), mode])
+        p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=400)
+        assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+        return [dict(np.load(out / f"out_{i}.npz")) for i in range(processes)]
+
+    (one,) = run("one", 1, 2, "straight")
+    two = run("two", 2, 1, "interrupt")
+    assert int(one["devices"]) == 2
+    for res in two:
+        assert int(res["processes"]) == 2 and int(res["devices"]) == 2 and set(res) == set(one)
+        for k in set(one) - {"processes", "devices"}:
+            np.testing.assert_array_equal(res[k], one[k], err_msg=k)
+    assert not np.array_equal(one["seed0_0"], one["seed1_0"])  # the seeds did differ

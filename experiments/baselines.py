@@ -115,10 +115,11 @@ def _has(path: Path, fp: str) -> bool:
         return False
 
 
-def load_adapters(cfg, root: Path, system, model_dir: Callable) -> dict[str, tuple[list, list]]:
-    """row -> (adapters per training seed, model fingerprints) for every baseline trained for all seeds."""
+def load_adapters(cfg, root: Path, system, model_dir: Callable, only=None) -> dict[str, tuple[list, list]]:
+    """row -> (adapters per training seed, model fingerprints) for every baseline (of ``only``, a list
+    of Baselines, if given) trained for all seeds."""
     out = {}
-    for b in baselines(cfg, system).values():
+    for b in baselines(cfg, system).values() if only is None else only:
         dirs = [model_dir(root, seed, b.folder) for seed in cfg.train_seeds]
         if not all((d / "tree.json").exists() for d in dirs):
             continue

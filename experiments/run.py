@@ -22,6 +22,7 @@ import shutil
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import jax
 import numpy as np
@@ -123,19 +124,35 @@ class Method:
     fingerprints: tuple
 
 
-def methods(cfg: ExperimentConfig, root: Path, system) -> dict[str, Method]:
-    """name -> Method, for every method whose trained models exist."""
+def method_builders(cfg: ExperimentConfig, root: Path, system) -> dict[str, Callable[[], Method | None]]:
+    """name -> a function building that table row's Method (None when its trained models are absent),
+    for every row this config and system can have, in table order."""
     warm = adapters.nominal(system).gains_unit if cfg.warm_start else None
     opts = dict(n_replay=cfg.n_replay, first_gains=warm)
 
     def learned(factory, kind="model", search=cfg.search, options=opts, **kw):
-        ads, fps = [], []
-        for seed in cfg.train_seeds:
-            m = checkpoint.load_model(model_dir(root, seed, kind))
-            ads.append(factory(m, search, **options, **kw))
-            fps.append(fingerprint(checkpoint.model_fingerprint(model_dir(root, seed, kind)), factory.__name__, search,
-                                   cfg.n_replay, cfg.warm_start, kw))
-        return Method(tuple(ads), system, tuple(fps))
+        def build():
+            dirs = [model_dir(root, seed, kind) for seed in cfg.train_seeds]
+            if kind == "model_nll" and not (dirs[0] / "model.json").exists():
+                return None
+            ads, fps = [], []
+            for d in dirs:
+                ads.append(factory(checkpoint.load_model(d), search, **options, **kw))
+                fps.append(fingerprint(checkpoint.model_fingerprint(d), factory.__name__, search, cfg.n_replay,
+                                       cfg.warm_start, kw))
+            return Method(tuple(ads), system, tuple(fps))
+
+        return build
+
+    def baseline(b):
+        def build():
+            found = baselines.load_adapters(cfg, root, system, model_dir, [b]).get(b.row)
+            if found is None:
+                return None
+            ads, fps = found
+            return Method(tuple(ads), system, tuple(fingerprint(fp, b.row, cfg.search, cfg.n_trials) for fp in fps))
+
+        return build
 
     out = {
         "OCCAM": learned(adapters.occam),
@@ -143,32 +160,27 @@ def methods(cfg: ExperimentConfig, root: Path, system) -> dict[str, Method]:
         "OCCAM (context-only)": learned(adapters.context_only),
         "OCCAM + refine": learned(adapters.occam, search=refine_search(cfg)),
         "LK-GP": learned(lk_gp_adapter, "model_phase1", options={}, n_trials=cfg.n_trials),
+        **{b.row: baseline(b) for b in baselines.baselines(cfg, system).values()},
     }
-    for row, (ads, fps) in baselines.load_adapters(cfg, root, system, model_dir).items():
-        out[row] = Method(tuple(ads), system, tuple(fingerprint(fp, row, cfg.search, cfg.n_trials) for fp in fps))
     if cfg.search.safe_mode:  # the paper's search beside the safe mode
         out["OCCAM (paper)"] = learned(adapters.occam, search=cfg.search.paper())
-    if (model_dir(root, cfg.train_seeds[0], "model_nll") / "model.json").exists():
-        out["OCCAM (NLL loss)"] = learned(adapters.occam, "model_nll")
+    out["OCCAM (NLL loss)"] = learned(adapters.occam, "model_nll")
     if system.is_robot:  # the fixed-gain baselines: nominal gains, on the system and on its controller variants
         for name, variant in {"Nominal": system, **system.baseline_variants()}.items():
-            out[name] = Method((adapters.nominal(variant),), variant, (fingerprint(name, variant),))
+            out[name] = lambda name=name, variant=variant: Method((adapters.nominal(variant),), variant,
+                                                                  (fingerprint(name, variant),))
     return out
+
+
+def methods(cfg: ExperimentConfig, root: Path, system, only: list[str] | None = None) -> dict[str, Method]:
+    """name -> Method for every row (or every row in ``only``) whose trained models exist."""
+    built = {n: build() for n, build in method_builders(cfg, root, system).items() if not only or n in only}
+    return {n: m for n, m in built.items() if m is not None}
 
 
 def lk_gp_adapter(phase1_model, search, n_trials: int):
     """LK-GP on the phase-1 network, with the config's candidate sizes and beta schedule."""
     return lk_gp(phase1_model, n_trials, search)
-
-
-def method_names(cfg: ExperimentConfig, system) -> list[str]:
-    names = ["OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM + refine", "OCCAM (NLL loss)", "LK-GP",
-             *(b.row for b in baselines.baselines(cfg, system).values())]
-    if cfg.search.safe_mode:
-        names.append("OCCAM (paper)")
-    if system.is_robot:
-        names += ["Nominal", *system.baseline_variants()]
-    return names
 
 
 def slug(name: str) -> str:
@@ -218,7 +230,7 @@ def evaluate_method(cfg: ExperimentConfig, root: Path, name: str, method: Method
 
 def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: list[str] | None = None) -> dict:
     system = system_of(cfg)
-    valid = method_names(cfg, system)
+    valid = list(method_builders(cfg, root, system))
     unknown = [n for n in only or () if n not in valid]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown} for --only; valid names: {', '.join(repr(v) for v in valid)}")
@@ -228,11 +240,8 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
     if distributed.is_main():
         (root / "eval" / "test_params.json").write_text(json.dumps(dict(names=system.params.names,
                                                                         params=params.tolist())))
-    all_methods = methods(cfg, root, system)
     results = {}
-    for name, method in all_methods.items():
-        if only and name not in only:
-            continue
+    for name, method in methods(cfg, root, system, only).items():
         results[name] = evaluate_method(cfg, root, name, method, params, tasks, test_fp, progress)
     title = f"{system.name}: {cfg.test_set} test set, {len(cfg.seeds)} seeds x {len(cfg.train_seeds)} training seeds"
     if not distributed.is_main():  # every process evaluated its share; process 0 writes the reports

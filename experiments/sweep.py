@@ -670,7 +670,7 @@ def build_methods(names: list[str], cfg, root: Path, system) -> tuple[dict[str, 
         if not (Path(model) / "model.json").exists():
             raise FileNotFoundError(f"no trained model at {model}; train one with `python -m experiments.run all "
                                     f"--system {system.name} --results {root.parent}` (or pass --results)")
-        available = pipeline.methods(cfg, root, system)
+        available = pipeline.methods(cfg, root, system, [n for n in names if n in learned])
         for n in names:
             if n in learned:
                 if n not in available:

@@ -80,17 +80,19 @@ def stage_train(cfg: ExperimentConfig, root: Path, progress: bool = True, phase2
     trained = fit_seeds(system, mcfg, tcfg, data, list(cfg.train_seeds), root / f"train{suffix}", fp,
                         progress=progress)
     outs = []
-    for seed, (final, phase1, log) in zip(cfg.train_seeds, trained if distributed.is_main() else ()):
+    for seed, (final, phase1, log) in zip(cfg.train_seeds, trained):  # every process saves; process 0 writes
         extra = dict(system=system.name, train=dataclasses.asdict(tcfg), seed=seed, log=log)
         outs.append(checkpoint.save_model(model_dir(root, seed, f"model{suffix}"), final, extra, fingerprint=fp))
         if suffix == "":
             checkpoint.save_model(model_dir(root, seed, "model_phase1"), phase1, extra, fingerprint=fp)
+        if not distributed.is_main():
+            continue
         report.plot_training(log, model_dir(root, seed, f"training{suffix}.png"),
                              f"{system.name}: meta-training ({tcfg.phase2_loss}), seed {seed}")
         last = log[-1]
         print(f"[train] {system.name} ({tcfg.phase2_loss}) seed {seed}: val filter MSE {last['filter_mse']:.4f}, "
               f"unseen {last['filter_unseen_mse']:.4f} -> {outs[-1]}")
-    distributed.barrier("experiments.run.train")  # every process trained its seeds; process 0 wrote them
+    distributed.barrier("experiments.run.train")
     if distributed.is_main():
         print(f"[train] {len(outs)} seed(s) in {time.time() - t0:.1f} s")
     return outs

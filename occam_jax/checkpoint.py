@@ -125,12 +125,16 @@ class TrainingCheckpoints:
 
 
 def _write_bundle(path, tree, meta_name: str, info: dict) -> Path:
-    """The arrays of ``tree`` under ``path/arrays`` (orbax) and ``info`` as ``path/meta_name``."""
+    """The arrays of ``tree`` under ``path/arrays`` (orbax) and ``info`` as ``path/meta_name``.
+
+    In a multi-process run every process calls it with the same host values; process 0 writes.
+    """
     path = Path(path).absolute()
     path.mkdir(parents=True, exist_ok=True)
-    with ocp.StandardCheckpointer() as ckptr:
-        ckptr.save(path / "arrays", _to_tree(tree), force=True)
-    (path / meta_name).write_text(json.dumps(info, indent=1))
+    with ocp.StandardCheckpointer() as ckptr:  # host arrays: orbax writes them from process 0
+        ckptr.save(path / "arrays", jax.tree.map(np.asarray, _to_tree(tree)), force=True)
+    if jax.process_index() == 0:
+        (path / meta_name).write_text(json.dumps(info, indent=1))
     return path
 
 

@@ -146,7 +146,8 @@ class FPACOHModel:
         return _MLP(self.config.kernel_hidden, self.config.feature_dim).apply({"params": self.kernel_params}, xn)
 
     def kernel(self, fa, fb):
-        return rbf(fa, fb, jax.nn.softplus(self.raw_lengthscale), jax.nn.softplus(self.raw_outputscale))
+        """(N, K) kernel of features (N, F), (K, F); a matmul (:func:`gp.rbf_matmul`)."""
+        return rbf_matmul(fa, fb, jax.nn.softplus(self.raw_lengthscale), jax.nn.softplus(self.raw_outputscale))
 
     def noise(self):
         return jax.nn.softplus(self.raw_noise) + self.config.noise_floor
@@ -174,14 +175,10 @@ class FPACOHModel:
 
     def whitened_predict(self, feats, post: Whitened, x_test):
         """:meth:`posterior_predict` from an incremental posterior: ``feats`` (N, F) the features of its
-        points, ``post`` built by :func:`gp.append` with :meth:`kernel_matmul`."""
-        res, var = whitened_predict(post, self.kernel_matmul(feats, self.feature_fn(x_test)),
+        points, ``post`` built by :func:`gp.append` with :meth:`kernel`."""
+        res, var = whitened_predict(post, self.kernel(feats, self.feature_fn(x_test)),
                                     jnp.full((x_test.shape[0],), self.outputscale()))
         return self._reward_units(self.mean_fn(x_test) + res, var)
-
-    def kernel_matmul(self, fa, fb):
-        """:meth:`kernel` as a matmul (:func:`gp.rbf_matmul`), for the online posterior's many candidates."""
-        return rbf_matmul(fa, fb, jax.nn.softplus(self.raw_lengthscale), self.outputscale())
 
     def _reward_units(self, mean, var):
         """Standardised latent mean and variance -> predictive mean and std (with noise) of the reward."""
@@ -354,7 +351,7 @@ class FPACOHAdapter:
         xn = m.standardise(g)[None]
         f = m.feature_fn(xn)
         slot = jnp.minimum(state.n_obs, self.n_trials - 1)
-        post = append(state.post, slot, m.kernel_matmul(state.feats, f)[:, 0], m.outputscale(),
+        post = append(state.post, slot, m.kernel(state.feats, f)[:, 0], m.outputscale(),
                       t - m.mean_fn(xn)[0], m.noise(), ok)
         previous, previous_valid, n_previous = ring_push(state.previous, state.previous_valid, state.n_previous,
                                                          g, g_ok)

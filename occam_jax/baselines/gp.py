@@ -41,7 +41,8 @@ def rbf(x1, x2, lengthscale, outputscale):
 
 def rbf_matmul(x1, x2, lengthscale, outputscale):
     """:func:`rbf` through ``|a|^2 + |b|^2 - 2 a.b`` (a, b the inputs over the lengthscales): one matmul and
-    no (N, K, D) intermediate, which XLA's CPU fusions evaluate slowly for large K.  Equal up to rounding."""
+    no (N, K, D) intermediate, which XLA's CPU fusions evaluate (and differentiate) several times slower.
+    Equal up to rounding."""
     a, b = x1 / lengthscale, x2 / lengthscale
     d2 = jnp.sum(a**2, -1)[:, None] + jnp.sum(b**2, -1)[None, :] - 2.0 * a @ b.T
     return outputscale * jnp.exp(-0.5 * jnp.maximum(d2, 0.0))

@@ -242,8 +242,9 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
     if distributed.is_main():
         (root / "eval" / "test_params.json").write_text(json.dumps(dict(names=system.params.names,
                                                                         params=params.tolist())))
+    all_methods = methods(cfg, root, system, only)
     results = {}
-    for name, method in methods(cfg, root, system, only).items():
+    for name, method in all_methods.items():
         results[name] = evaluate_method(cfg, root, name, method, params, tasks, test_fp, progress)
     title = f"{system.name}: {cfg.test_set} test set, {len(cfg.seeds)} seeds x {len(cfg.train_seeds)} training seeds"
     if not distributed.is_main():  # every process evaluated its share; process 0 writes the reports

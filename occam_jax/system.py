@@ -252,6 +252,15 @@ class System:
         """The warm-up segment that produces the first history (default: one normal segment)."""
         return self.run_segment(params, gains, task, state, key)
 
+    def make_segment(self, metrics, context: Context, state, crashed) -> Segment:
+        """The Segment of an interval from its measured metrics.  A robot's survival metric
+        (1.0, or 0.0 when ``crashed``) is inserted at ``survival_metric`` here, so it always
+        equals 1 - crashed; ``metrics`` holds the other M - 1 (all M for a system without one)."""
+        crashed = jnp.asarray(crashed, bool)
+        if self.is_robot:
+            metrics = jnp.insert(metrics, self.survival_metric, (~crashed).astype(metrics.dtype))
+        return Segment(metrics=metrics, context=context, state=state, crashed=crashed)
+
     def sample_gains(self, key) -> jax.Array:
         """Random gains (G,) for dataset generation (default: uniform in the gain box)."""
         return self.gains.sample(key)

@@ -279,13 +279,9 @@ class QuadrotorSystem(System):
     def run_steps(self, params, gains, task, state, key, n_steps: int) -> Segment:
         """Like :meth:`run_segment` for an explicit (static) number of control steps (>= H)."""
         state, log = self.rollout(params, gains, task, state, key, n_steps)
-        survived = (~state.crashed).astype(jnp.float32)
-        return Segment(
-            metrics=jnp.append(jnp.mean(log.metric, axis=0), survived),
-            context=Context(history=log.row[-self.history_length :], task=jnp.zeros((0,), jnp.float32)),
-            state=state,
-            crashed=state.crashed,
-        )
+        return self.make_segment(jnp.mean(log.metric, axis=0),
+                                 Context(history=log.row[-self.history_length :], task=jnp.zeros((0,), jnp.float32)),
+                                 state, state.crashed)
 
     def run_segment(self, params, gains, task, state, key) -> Segment:
         """One dT = segment_steps * ctrl_dt (4 s) interval; metrics raw

@@ -266,12 +266,9 @@ class QuadrupedSystem(System):
     def run_steps(self, params, gains, task, state, key, n_steps: int) -> Segment:
         """Like :meth:`run_segment` for an explicit (static) number of control steps (>= H)."""
         state, log = self.rollout(params, gains, task, state, key, n_steps)
-        return Segment(
-            metrics=jnp.append(jnp.mean(log.metric, axis=0), (~state.crashed).astype(jnp.float32)),
-            context=Context(history=log.row[-self.history_length:], task=jnp.asarray(task, jnp.float32)),
-            state=state,
-            crashed=state.crashed,
-        )
+        return self.make_segment(jnp.mean(log.metric, axis=0),
+                                 Context(history=log.row[-self.history_length:], task=jnp.asarray(task, jnp.float32)),
+                                 state, state.crashed)
 
     def run_segment(self, params, gains, task, state, key) -> Segment:
         """One dT (segment_steps control steps, 3 s by default) with behaviour ``gains``; raw

@@ -234,9 +234,8 @@ class RaceCar(System):
         worst = jnp.asarray([self.crash_distance, 1.0, 0.0], jnp.float32)
         crashed = c.hit | ~finished
         metrics = jnp.where(crashed, progress * driven + (1.0 - progress) * worst, driven)
-        metrics = jnp.append(metrics, (~crashed).astype(jnp.float32))
         ctx = Context(history=_history(sim), task=self.task_features(task, sim.idx))
-        return Segment(metrics=metrics, context=ctx, state=sim, crashed=crashed)
+        return self.make_segment(metrics, ctx, sim, crashed)
 
     def run_points(self, params, gains0, gains1, tasks: trk.Track, states: SimState, keys0=None, keys1=None,
                    lanes: int | None = None, block: int = POOL_BLOCK) -> dict:

@@ -234,7 +234,7 @@ def test_crash_is_flagged_with_finite_metrics(system, bank):
     # nominal controller on every metric's "good" direction (more error, more slip, less speed)
     nominal = jnp.asarray(system.nominal_gains)
     ok = jax.jit(lambda: system.run_segment(theta, nominal, task, system.init_state(theta, task)))()
-    assert not bool(ok.crashed)
+    assert not bool(ok.crashed) and float(ok.metrics[system.survival_metric]) == 1.0
     progress = (int(s.state.idx) - 0) / system.segment_length
     assert progress < 1.0
     reward = lambda m: float(np.asarray(system.cost_weights) @ np.asarray(system.invert(m)))  # noqa: E731

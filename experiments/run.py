@@ -132,10 +132,12 @@ def method_builders(cfg: ExperimentConfig, root: Path, system) -> dict[str, Call
     warm = adapters.nominal(system).gains_unit if cfg.warm_start else None
     opts = dict(n_replay=cfg.n_replay, first_gains=warm)
 
-    def learned(factory, kind="model", search=cfg.search, options=opts, **kw):
+    def learned(factory, kind="model", search=cfg.search, options=opts, optional=False, **kw):
+        """A row of ``factory`` adapters on the ``kind`` models; an ``optional`` row is absent
+        (None) when they were not trained, the others raise load_model's error."""
         def build():
             dirs = [model_dir(root, seed, kind) for seed in cfg.train_seeds]
-            if kind == "model_nll" and not (dirs[0] / "model.json").exists():
+            if optional and not (dirs[0] / "model.json").exists():
                 return None
             ads, fps = [], []
             for d in dirs:
@@ -166,7 +168,7 @@ def method_builders(cfg: ExperimentConfig, root: Path, system) -> dict[str, Call
     }
     if cfg.search.safe_mode:  # the paper's search beside the safe mode
         out["OCCAM (paper)"] = learned(adapters.occam, search=cfg.search.paper())
-    out["OCCAM (NLL loss)"] = learned(adapters.occam, "model_nll")
+    out["OCCAM (NLL loss)"] = learned(adapters.occam, "model_nll", optional=True)
     if system.is_robot:  # the fixed-gain baselines: nominal gains, on the system and on its controller variants
         for name, variant in {"Nominal": system, **system.baseline_variants()}.items():
             out[name] = lambda name=name, variant=variant: Method((adapters.nominal(variant),), variant,

@@ -77,7 +77,9 @@ def seed_ratio(system_name: str, n_seeds: int = 5, n_tasks: int | None = None, p
         raise ValueError(f"n_seeds must be >= 2 to compare with one seed, got {n_seeds}")
     want = cpu_devices or os.cpu_count() or 1
     if jax.default_backend() == "cpu" and want != jax.device_count():
-        return _in_subprocess(system_name, n_seeds, n_tasks, epoch_scale, want)
+        return _in_subprocess(want, system=system_name, seeds=n_seeds, n_tasks=n_tasks,
+                              points_per_task=points_per_task, epoch_scale=epoch_scale, repeats=repeats,
+                              data_dir=data_dir)
     default = SIZES.get(system_name, ROBOT_SIZE)
     n_tasks, points = n_tasks or default[0], points_per_task or default[1]
     cfg = get_config(system_name)
@@ -96,12 +98,15 @@ def seed_ratio(system_name: str, n_seeds: int = 5, n_tasks: int | None = None, p
                 ratio=tS / t1, ratio_first=tS_first / t1_first, target=2.5)
 
 
-def _in_subprocess(system_name: str, n_seeds: int, n_tasks: int | None, epoch_scale: float, devices: int) -> dict:
-    """``seed_ratio`` run by ``python -m experiments.bench_train`` on ``devices`` forced CPU devices."""
+def _in_subprocess(devices: int, **options) -> dict:
+    """``seed_ratio`` run by ``python -m experiments.bench_train`` on ``devices`` forced CPU devices;
+    ``options``: its command-line options by name (None = the default)."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "ratio.json"
-        cmd = [sys.executable, "-m", "experiments.bench_train", "--system", system_name, "--seeds", str(n_seeds),
-               "--epoch-scale", str(epoch_scale), "--out", str(out)] + (["--n-tasks", str(n_tasks)] if n_tasks else [])
+        cmd = [sys.executable, "-m", "experiments.bench_train", "--cpu-devices", str(devices), "--out", str(out)]
+        for name, value in options.items():
+            if value is not None:
+                cmd += [f"--{name.replace('_', '-')}", str(value)]
         flags = f"--xla_force_host_platform_device_count={devices} {os.environ.get('XLA_FLAGS', '')}"
         subprocess.run(cmd, check=True, env=dict(os.environ, XLA_FLAGS=flags.strip()))
         return json.loads(out.read_text())[0]
@@ -113,13 +118,17 @@ def main(argv=None) -> int:
     ap.add_argument("--system", nargs="+", default=["branin", "racecar"])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--n-tasks", type=int, default=None)
+    ap.add_argument("--points-per-task", type=int, default=None)
+    ap.add_argument("--repeats", type=int, default=2, help="timed calls after the first (their median)")
+    ap.add_argument("--data-dir", default=None, help="where the timing dataset is generated (default: a temp folder)")
     ap.add_argument("--epoch-scale", type=float, default=0.1)
     ap.add_argument("--cpu-devices", type=int, default=None, help="JAX CPU devices (default: one per core)")
     ap.add_argument("--out", default=None, help="also write the results as JSON here")
     args = ap.parse_args(argv)
     rows = []
     for name in args.system:
-        r = seed_ratio(name, args.seeds, n_tasks=args.n_tasks, epoch_scale=args.epoch_scale,
+        r = seed_ratio(name, args.seeds, n_tasks=args.n_tasks, points_per_task=args.points_per_task,
+                       epoch_scale=args.epoch_scale, repeats=args.repeats, data_dir=args.data_dir,
                        cpu_devices=args.cpu_devices)
         r.update(machine=f"{platform.machine()} cores={os.cpu_count()} backend={jax.default_backend()}",
                  load_average=f"{os.getloadavg()[0]:.2f}")

@@ -3,9 +3,14 @@ on the robots, to the survival weight (the reward a crash is taken to cost, ``Se
 
 The paper does not give its schedule, so we choose it here on *in-distribution validation*
 parameters (drawn from the training box with their own seed, never the test set) and report
-the test-set numbers beside them for transparency.  Writes results/<system>/sensitivity.{md,csv}.
+the test-set numbers beside them for transparency.  With ``--train-seeds K`` every setting is run
+with the models of the first K training seeds and scored by the mean over them (the MSE loss
+leaves the scale of the predicted std free, so one schedule means something different for each
+training); ``--protocol paper`` reads ``results/<system>_paper/`` and uses the paper's trial count.
+Writes ``<results folder>/sensitivity[_<model>].{md,csv}``.
 
     python -m experiments.sensitivity --system branin
+    python -m experiments.sensitivity --system hartmann --protocol paper --train-seeds 5 --model model_nll
     python -m experiments.sensitivity --system racecar --schedules=-1:-3:0,-1:-3:5   # b0:b_last[:w_s]
 
 Safe mode (robots, ``--safe``): a grid over the chance constraint (``min_survival``,
@@ -31,7 +36,7 @@ import jax
 import numpy as np
 
 from experiments import report
-from experiments.configs import get_config
+from experiments.configs import PROTOCOLS, get_config
 from experiments.run import model_dir, system_of, test_set
 from occam_jax import adapters, checkpoint
 from occam_jax.evaluate import compile_count, evaluate
@@ -188,6 +193,12 @@ def main(argv=None) -> int:
     ap.add_argument("--system", default="branin")
     ap.add_argument("--results", default="results")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--protocol", default="default", choices=PROTOCOLS,
+                    help="'paper': the paper's trial count and search candidates (results/<system>_paper/)")
+    ap.add_argument("--train-seeds", type=int, default=1,
+                    help="score every setting by the mean over the models of the first K training seeds")
+    ap.add_argument("--model", default="model", choices=("model", "model_nll"),
+                    help="which trained OCCAM model: the MSE phase-2 loss (model) or the NLL one (model_nll)")
     ap.add_argument("--schedules", default=None,
                     help="'b0:b1[:w_s],...' instead of the default grid (w_s: survival weight, default the config's)")
     ap.add_argument("--warm-start", action="store_true", help="trial 0 runs the nominal gains (ExperimentConfig.warm_start)")
@@ -202,7 +213,9 @@ def main(argv=None) -> int:
     ap.add_argument("--system-option", action="append", default=[],
                     help="KEY=VALUE system option on top of the config's (e.g. backend=analytic)")
     args = ap.parse_args(argv)
-    cfg = get_config(args.system)
+    cfg = get_config(args.system, protocol=args.protocol)
+    if not 1 <= args.train_seeds <= len(cfg.train_seeds):
+        ap.error(f"--train-seeds must lie in 1..{len(cfg.train_seeds)} (the config's training seeds)")
     if args.warm_start:
         cfg = cfg.scaled(warm_start=True)
     if args.system_option:
@@ -211,9 +224,11 @@ def main(argv=None) -> int:
             k, v = item.split("=", 1)
             opts[k] = type(opts[k])(v) if k in opts else v
         cfg = cfg.scaled(system_options=tuple(opts.items()))
-    root = Path(args.results) / (args.folder or args.system)
+    folder = args.system if args.protocol == "default" else f"{args.system}_{args.protocol}"
+    root = Path(args.results) / (args.folder or folder)
     system = system_of(cfg)
-    model = checkpoint.load_model(model_dir(root, cfg.train_seeds[0]))
+    models = [checkpoint.load_model(model_dir(root, s, args.model)) for s in cfg.train_seeds[:args.train_seeds]]
+    model = models[0]
     if args.safe or args.safe_test:
         seeds = list(range(100, 100 + args.seeds))
         if args.safe:
@@ -241,17 +256,23 @@ def main(argv=None) -> int:
     for b0, b1, *rest in schedules:
         w_s = rest[0] if rest else cfg.search.survival_weight
         step = (b1 - b0) / max(cfg.n_trials - 1, 1)
-        adapter = adapters.occam(model, dataclasses.replace(cfg.search, beta0=b0, beta_step=step, survival_weight=w_s),
-                                 first_gains=warm)
+        search = dataclasses.replace(cfg.search, beta0=b0, beta_step=step, survival_weight=w_s)
         row = dict(beta0=b0, beta_last=b1, survival_weight=w_s)
         for name, (p, t) in sets.items():
-            ep = evaluate(system, adapter, p, t, seeds, cfg.n_trials, progress=False)
-            if robot:  # higher is better
-                row[f"{name} final reward"], mean = robot_score(ep, cfg.last_k)
+            eps = [evaluate(system, adapters.occam(m, search, first_gains=warm), p, t, seeds, cfg.n_trials,
+                            progress=False) for m in models]
+            if robot:  # higher is better; several training seeds: the mean of their means
+                scores = [robot_score(ep, cfg.last_k) for ep in eps]
+                mean = float(np.mean([m for _, m in scores]))
+                row[f"{name} final reward"] = scores[0][0] if len(eps) == 1 else f"{mean:.3f}"
                 row[f"_{name}"] = -mean
-            else:  # lower is better: raw value over the last trials
-                final = ep.metrics[..., -cfg.last_k:, 0].mean(-1) * scale
+            else:  # lower is better: raw value over the last trials, per training seed
+                finals = [ep.metrics[..., -cfg.last_k:, 0].mean(-1) * scale for ep in eps]
+                final = np.concatenate([f.ravel() for f in finals])
                 row[f"{name} last-{cfg.last_k}"] = f"{final.mean():.3g} ± {final.std():.3g}"
+                if len(models) > 1:
+                    per_seed = np.asarray([f.mean() for f in finals])
+                    row[f"{name} between training seeds"] = f"{per_seed.mean():.3g} ± {per_seed.std():.3g}"
                 row[f"_{name}"] = float(final.mean())
         rows.append(row)
         print(row)
@@ -267,9 +288,10 @@ def main(argv=None) -> int:
     for r in rows:
         r["chosen"] = "<-" if r is best else ""
         r.pop("_validation"), r.pop("_test", None)
-    md = report.write_table(rows, root / "sensitivity",
-                            f"{system.name}: beta schedule (linear beta0 -> beta_last over {cfg.n_trials} trials) "
-                            f"and survival weight, chosen on validation")
+    name = "sensitivity" if args.model == "model" else f"sensitivity_{args.model}"
+    md = report.write_table(rows, root / name,
+                            f"{system.name} ({args.model}, {len(models)} training seed(s)): beta schedule (linear "
+                            f"beta0 -> beta_last over {cfg.n_trials} trials) and survival weight, chosen on validation")
     print(md)
     print(f"[sensitivity] {len(schedules)} settings x {len(sets)} sets: {compile_count()} compiled evaluation programs")
     return 0

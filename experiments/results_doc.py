@@ -21,7 +21,8 @@ vectors).  Robot rows give the reported reward (fixed per-system normaliser, a c
 `--protocol paper` (100 trials on Branin, 40 on Hartmann, uniform candidates; in-distribution test
 sets on the robots)."""
 
-TABLES = ("table", "search", "loss_comparison", "mass_drop", "friction_sweep", "drifting_grip", "sensitivity")
+TABLES = ("table", "search", "loss_comparison", "mass_drop", "friction_sweep", "drifting_grip", "sensitivity",
+          "sensitivity_model_nll")
 
 
 def section(folder: Path) -> str:

@@ -262,17 +262,26 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
     return results
 
 
+def git(*args) -> str:
+    """The output of ``git *args`` in the working directory ('' where git is unavailable)."""
+    import subprocess
+
+    try:
+        return subprocess.run(["git", *args], capture_output=True, text=True, timeout=10).stdout.strip()
+    except OSError:
+        return ""
+
+
+def commit_label() -> str:
+    """The short commit of the working tree, marked when tracked files have uncommitted changes."""
+    dirty = " (with uncommitted changes)" if git("status", "--porcelain", "--untracked-files=no") else ""
+    return git("rev-parse", "--short", "HEAD") + dirty
+
+
 def write_provenance(cfg: ExperimentConfig, root: Path) -> None:
     """What made this folder's tables: the command, the commit, the config and the machine."""
     import os
     import platform
-    import subprocess
-
-    def git(*a):
-        try:
-            return subprocess.run(["git", *a], capture_output=True, text=True, timeout=10).stdout.strip()
-        except OSError:
-            return ""
 
     (root / "provenance.json").write_text(json.dumps(dict(
         command="python -m experiments.run " + " ".join(sys.argv[1:]), commit=git("rev-parse", "--short", "HEAD"),

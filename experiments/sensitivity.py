@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
 from pathlib import Path
 
@@ -37,7 +38,7 @@ import numpy as np
 
 from experiments import report
 from experiments.configs import PROTOCOLS, get_config
-from experiments.run import model_dir, system_of, test_set
+from experiments.run import commit_label, model_dir, system_of, test_set
 from occam_jax import adapters, checkpoint
 from occam_jax.evaluate import compile_count, evaluate
 
@@ -289,9 +290,11 @@ def main(argv=None) -> int:
         r["chosen"] = "<-" if r is best else ""
         r.pop("_validation"), r.pop("_test", None)
     name = "sensitivity" if args.model == "model" else f"sensitivity_{args.model}"
+    command = "python -m experiments.sensitivity " + " ".join(sys.argv[1:] if argv is None else argv)
     md = report.write_table(rows, root / name,
                             f"{system.name} ({args.model}, {len(models)} training seed(s)): beta schedule (linear "
-                            f"beta0 -> beta_last over {cfg.n_trials} trials) and survival weight, chosen on validation")
+                            f"beta0 -> beta_last over {cfg.n_trials} trials) and survival weight, chosen on "
+                            f"validation\n\nMade by `{command}` at commit `{commit_label()}`.")
     print(md)
     print(f"[sensitivity] {len(schedules)} settings x {len(sets)} sets: {compile_count()} compiled evaluation programs")
     return 0

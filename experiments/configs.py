@@ -175,8 +175,10 @@ SMOKE = dict(n_tasks=64, points_per_task=32, chunk_tasks=32, n_test=4, seeds=(0,
 # test sets on the robots, and five training seeds on the benchmarks, three on the robots.
 PAPER_TRIALS = {"branin": 100, "hartmann": 40}
 PROTOCOLS = ("default", "paper")
-# the rows of supp. Table 10 (benchmarks); the robots' paper runs evaluate every method
-PAPER_ROWS = {s: ("F-PACOH", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM") for s in PAPER_TRIALS}
+# the rows of supp. Table 10 (benchmarks), and OCCAM with the NLL phase-2 loss beside the paper's MSE;
+# the robots' paper runs evaluate every method
+PAPER_ROWS = {s: ("F-PACOH", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM", "OCCAM (NLL loss)")
+              for s in PAPER_TRIALS}
 
 
 def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:

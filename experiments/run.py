@@ -350,7 +350,7 @@ STAGES = {
     "train-baselines": "meta-train Reptile (and F-PACOH on gain-only systems) for every training seed",
     "eval": "evaluate every method on the config's test set; tables and figures",
     "all": "dataset, train and eval",
-    "paper": "the paper's comparison: dataset, train, train-baselines and eval under --protocol paper",
+    "paper": "the paper's comparison: dataset, train, train-nll, train-baselines and eval under --protocol paper",
     "normaliser": "regenerate the system's fixed reporting normaliser (sims/normalisers.json)",
 }
 
@@ -429,8 +429,8 @@ def main(argv=None) -> int:
     distributed.barrier("experiments.run.fresh")
     root.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
-    stages = {"all": ["dataset", "train", "eval"], "paper": ["dataset", "train", "train-baselines", "eval"]}.get(
-        args.stage, [args.stage])
+    stages = {"all": ["dataset", "train", "eval"],
+              "paper": ["dataset", "train", "train-nll", "train-baselines", "eval"]}.get(args.stage, [args.stage])
     only = args.only.split(",") if getattr(args, "only", None) else None
     if args.stage == "paper" and only is None:
         only = list(PAPER_ROWS.get(args.system, ())) or None

@@ -1,10 +1,11 @@
 """Random-walk Kalman filter on the basis weights w (the model's last linear layer).
 
 Measurement model  y = Phi^T w + v,  v ~ N(0, R);  process model  w' = w + q,  q ~ N(0, Q).
-``B`` = number of bases, ``M`` = number of metrics.  All solves use Cholesky factors; the
-covariance update is the Joseph form expanded to O(B^2 M) terms (first-order insensitive to
-rounding in the gain, like the product form) and symmetrised.  ``filter_sequence`` recomputes
-each step in the backward pass instead of storing its intermediates.
+``B`` = number of bases, ``M`` = number of metrics.  Every update goes through the Cholesky
+factor L of the innovation covariance S = Phi^T Sigma^- Phi + R: with W = L^-1 (Sigma^- Phi)^T,
+the posterior covariance is Sigma^- - W^T W (a PSD matrix subtracted in O(B^2 M), no gain matrix
+formed) and symmetrised.  ``filter_sequence`` recomputes each step in the backward pass instead
+of storing its intermediates.
 
 The matrices are tiny (B <= 15, M <= 5) and training vmaps the filter over tasks and seeds.
 Small products are therefore written as broadcast multiply-and-sum and the M x M Cholesky solve
@@ -59,25 +60,42 @@ def _cholesky_unrolled(a):
     return jnp.stack([jnp.stack([L[i][j] if j <= i else zero for j in range(n)], -1) for i in range(n)], -2)
 
 
+def _forward_rows(L, b) -> list:
+    """Rows of z = L^-1 b for L (n, n) lower, b (n, k): forward substitution, unrolled."""
+    z = []
+    for i in range(L.shape[-1]):
+        z.append((b[..., i, :] - sum(L[..., i, k, None] * z[k] for k in range(i))) / L[..., i, i, None])
+    return z
+
+
 def _cho_solve_unrolled(L, b):
     """Solve (L L^T) x = b for L (n, n) lower, b (n, k): forward then backward substitution."""
     n = L.shape[-1]
-    z = []
-    for i in range(n):
-        z.append((b[..., i, :] - sum(L[..., i, k, None] * z[k] for k in range(i))) / L[..., i, i, None])
+    z = _forward_rows(L, b)
     x = [None] * n
     for i in reversed(range(n)):
         x[i] = (z[i] - sum(L[..., k, i, None] * x[k] for k in range(i + 1, n))) / L[..., i, i, None]
     return jnp.stack(x, -2)
 
 
+def _regularised(a, jitter: float):
+    return symmetrise(a) + jitter * jnp.eye(a.shape[-1], dtype=a.dtype)
+
+
 def psd_solve(a, b, jitter: float = 1e-6):
     """Solve a x = b for symmetric positive definite a (n, n) and b (n, k) via Cholesky."""
-    n = a.shape[-1]
-    a = symmetrise(a) + jitter * jnp.eye(n, dtype=a.dtype)
-    if n <= UNROLL_MAX:
+    a = _regularised(a, jitter)
+    if a.shape[-1] <= UNROLL_MAX:
         return _cho_solve_unrolled(_cholesky_unrolled(a), b)
     return jsl.cho_solve((jnp.linalg.cholesky(a), True), b)
+
+
+def whiten(a, b, jitter: float = 1e-6):
+    """L^-1 b for the lower Cholesky factor L of symmetric positive definite a (n, n); b (n, k)."""
+    a = _regularised(a, jitter)
+    if a.shape[-1] <= UNROLL_MAX:
+        return jnp.stack(_forward_rows(_cholesky_unrolled(a), b), -2)
+    return jsl.solve_triangular(jnp.linalg.cholesky(a), b, lower=True)
 
 
 def predict(belief: Belief, phi):
@@ -95,15 +113,12 @@ def update(belief: Belief, phi, y, Q, R) -> Belief:
     cov_prior = belief.cov + Q
     innovation = y - jnp.sum(phi * belief.mean[:, None], 0)
     cov_phi = matmul(cov_prior, phi)  # (B, M)
-    S = symmetrise(matmul(phi.T, cov_phi) + R)  # (M, M)
-    # K = Sigma^- Phi S^-1  computed as (S^-1 Phi^T Sigma^-)^T
-    gain = psd_solve(S, cov_phi.T).T  # (B, M)
-    mean = belief.mean + jnp.sum(gain * innovation, -1)
-    # Joseph form (I - K Phi^T) Sigma^- (I - K Phi^T)^T + K R K^T, expanded with C = Sigma^- Phi and
-    # S K^T = C^T into Sigma^- - K C^T - C K^T + K S K^T: first-order insensitive to errors in K like
-    # the product form, at O(B^2 M) instead of O(B^3) per update
-    KC = matmul(gain, cov_phi.T)  # (B, B)
-    cov = cov_prior - KC - KC.T + matmul(matmul(gain, S), gain.T)
+    S = matmul(phi.T, cov_phi) + R  # (M, M)
+    # with S = L L^T:  K = C S^-1 = W^T L^-1,  K S K^T = W^T W  for C = Sigma^- Phi,  W = L^-1 C^T
+    white = whiten(S, jnp.concatenate([cov_phi.T, innovation[:, None]], -1))  # (M, B + 1)
+    W, white_innovation = white[:, :-1], white[:, -1]
+    mean = belief.mean + jnp.sum(W * white_innovation[:, None], 0)
+    cov = cov_prior - matmul(W.T, W)
     return Belief(mean, symmetrise(cov))
 
 

@@ -1,5 +1,11 @@
 """LK-GP adapter: its GP is the closed-form posterior of the valid data, invalid data never enter,
-exploration uses the network's mean, and it runs under jit, vmap and the evaluation loop."""
+exploration uses the network's mean, and it runs under jit, vmap and the evaluation loop, on one CPU
+device or two."""
+import os
+import subprocess
+import sys
+import textwrap
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,8 +30,8 @@ def make(model, guaranteed=True):
     return lk_gp(model, 8, SEARCH, n_explore=2, fit_steps=20, guaranteed=guaranteed)
 
 
-@pytest.fixture(scope="module")
-def branin():
+def branin_model():
+    """Branin and a random phase-1 network with a fixed last layer."""
     system = get_system("branin")
     cfg = ModelConfig.for_system(system, hidden=(8,), n_bases=3)
     lo, hi = system.gains.arrays()
@@ -34,6 +40,11 @@ def branin():
     model = init_model(cfg, scalers, jax.random.PRNGKey(0))
     model = model.replace(last_layer=jnp.asarray([1.0, -0.5, 0.7]))
     return system, model
+
+
+@pytest.fixture(scope="module")
+def branin():
+    return branin_model()
 
 
 def _observe_all(adapter, state, gains, metrics, valid):
@@ -149,3 +160,42 @@ def test_runs_under_jit_vmap_and_the_evaluation_loop_on_branin(branin):
     assert ep.metrics[..., 0].min(-1).mean() < float(jnp.mean(uniform))
     # the seeds differ (vmapped keys reach the candidates)
     assert not np.allclose(ep.gains[:, 0], ep.gains[:, 1])
+
+
+def many_candidates_run(chunk: int) -> dict:
+    """4 test parameters x 2 seeds x 6 trials on Branin with over 2000 candidates, ``chunk`` runs per call:
+    gains (4, 2, 6, 2), reward and predicted (4, 2, 6), and the device count."""
+    system, model = branin_model()
+    search = SearchConfig(n_samples=2048, n_previous=32, n_jitter=5, beta0=1.0, beta_step=0.0)
+    params = np.asarray(system.params.sample_ood(jax.random.PRNGKey(1), (4,), joint_side=True))
+    ep = evaluate(system, lk_gp(model, 6, search, n_explore=2, fit_steps=20), params, jnp.zeros((4, 0)), [0, 1], 6,
+                  chunk=chunk, progress=False)
+    return dict(gains=ep.gains, reward=ep.reward, predicted=ep.predicted, n=jax.device_count())
+
+
+TWO_DEVICES = textwrap.dedent("""
+    import sys
+    import numpy as np
+    sys.path[:0] = [{root!r}, {tests!r}]
+    from test_lkgp import many_candidates_run
+    np.savez({out!r}, **many_candidates_run(8))
+""")
+
+
+def test_two_cpu_devices_of_one_process_give_the_one_device_numbers(tmp_path):
+    # each device's GP solves are a batch of 4 (6, 6) x (6, K) solves, which jaxlib's LAPACK kernel splits
+    # into tasks on the intra-op thread pool that the two devices share (gp.one_matrix_per_call)
+    tests = os.path.dirname(os.path.abspath(__file__))
+    out = tmp_path / "two.npz"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    script = TWO_DEVICES.format(root=os.path.dirname(tests), tests=tests, out=str(out))
+    proc = subprocess.Popen([sys.executable, "-c", script], env=env)
+    try:
+        one = many_candidates_run(4)  # as many runs per call as each of the two devices gets
+        assert proc.wait(timeout=300) == 0
+    finally:  # a stalled run is stopped
+        proc.kill()
+    two = np.load(out)
+    assert int(one["n"]) == 1 and int(two["n"]) == 2
+    for k in ("gains", "reward", "predicted"):
+        np.testing.assert_allclose(one[k], two[k], rtol=1e-5, atol=1e-6, err_msg=k)

@@ -60,9 +60,9 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
-# two local CPU processes (jax.distributed) against one, bit for bit
+# two local CPU processes (jax.distributed) against one, bit for bit; LK-GP on two CPU devices of one process
 test-dist: $(STAMP)
-	$(PY) -m pytest -q -m slow tests/test_distributed.py
+	$(PY) -m pytest -q -m slow tests/test_distributed.py tests/test_lkgp.py
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench

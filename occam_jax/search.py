@@ -36,6 +36,7 @@ compiled program serves a whole grid; the sizes stay static (:class:`SearchConfi
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -209,15 +210,65 @@ def _score_chunked(model, belief, task, latent, beta, gains_unit, hyper: SearchH
     return tuple(out)
 
 
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def _threefry2x32(k0, k1, x0, x1):
+    """The Threefry-2x32 hash (20 rounds) of the counter words (x0, x1) under the key words (k0, k1), unrolled."""
+    ks = (k0, k1, k0 ^ k1 ^ jnp.uint32(0x1BD11BDA))
+    x0, x1 = x0 + ks[0], x1 + ks[1]
+    for i in range(5):
+        for r in _ROTATIONS[i % 2]:
+            x0 = x0 + x1
+            x1 = x0 ^ ((x1 << jnp.uint32(r)) | (x1 >> jnp.uint32(32 - r)))
+        x0, x1 = x0 + ks[(i + 1) % 3], x1 + ks[(i + 2) % 3] + jnp.uint32(i + 1)
+    return x0, x1
+
+
+def _threefry_key_data(key):
+    """The (2,) uint32 words of a threefry2x32 key (typed or raw), or None for another PRNG or setting."""
+    if jax.config.jax_enable_x64 or not jax.config.jax_threefry_partitionable:
+        return None
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return jax.random.key_data(key) if str(jax.random.key_impl(key)) == "threefry2x32" else None
+    return key if jax.config.jax_default_prng_impl == "threefry2x32" and key.shape == (2,) else None
+
+
+def uniform_draws(key, shape):
+    """``jax.random.uniform(key, shape)`` bit for bit: float32 draws in [0, 1) of shape ``shape``.
+
+    With the default PRNG (threefry2x32, partitionable counters: element i hashes the 64-bit counter i)
+    the hash is written out here, so XLA fuses it into one elementwise pass; the CPU lowering of
+    ``jax.random.uniform`` loops over the rounds with whole arrays as loop state (about 8x slower).
+    Other PRNGs or settings, and more than 2^32 elements, go to ``jax.random.uniform``.
+    """
+    words = _threefry_key_data(key)
+    size = math.prod(shape)
+    if words is None or size >= 2 ** 32:
+        return jax.random.uniform(key, shape)
+    i = jax.lax.iota(jnp.uint32, size)
+    b0, b1 = _threefry2x32(words[0], words[1], jnp.zeros_like(i), i)
+    mantissa = ((b0 ^ b1) >> jnp.uint32(9)) | jnp.uint32(0x3F800000)
+    return (jax.lax.bitcast_convert_type(mantissa, jnp.float32) - 1.0).reshape(shape)
+
+
 def safe_samples(key, n: int, anchors, anchor_ok, radius):
     """``n`` points (n, G): each uniform in the L-inf ball of ``radius`` around a random valid anchor
-    (anchors (K, G), anchor_ok (K,)), clipped to [0, 1]; uniform in the box when no anchor is valid."""
+    (anchors (K, G), anchor_ok (K,)), clipped to [0, 1]; uniform in the box when no anchor is valid.
+
+    The anchor draw (a Gumbel draw per point and anchor) runs under ``lax.cond`` on ``radius < 1``:
+    with the safe set off and ``radius`` not batched (one traced radius for a vmapped batch) it is skipped.
+    """
     k_a, k_u = jax.random.split(key)
-    logits = jnp.where(anchor_ok, 0.0, -jnp.inf)
-    idx = jax.random.categorical(k_a, jnp.where(jnp.any(anchor_ok), logits, 0.0), shape=(n,))
-    u = jax.random.uniform(k_u, (n, anchors.shape[-1]))
-    local = jnp.clip(anchors[idx] + radius * (2.0 * u - 1.0), 0.0, 1.0)
-    return jnp.where(jnp.any(anchor_ok) & (radius < 1.0), local, u)
+    u = uniform_draws(k_u, (n, anchors.shape[-1]))
+
+    def local(u):
+        logits = jnp.where(anchor_ok, 0.0, -jnp.inf)
+        idx = jax.random.categorical(k_a, jnp.where(jnp.any(anchor_ok), logits, 0.0), shape=(n,))
+        near = jnp.clip(anchors[idx] + radius * (2.0 * u - 1.0), 0.0, 1.0)
+        return jnp.where(jnp.any(anchor_ok), near, u)
+
+    return jax.lax.cond(jnp.asarray(radius) < 1.0, local, lambda u: u, u)
 
 
 @jax.custom_batching.custom_vmap
@@ -238,9 +289,9 @@ def candidate_blocks(key, gain_dim: int, previous, previous_valid, cfg: SearchCo
     followed by their jittered copies (K (1 + J), G) with their validity (K (1 + J),)."""
     k_u, k_j = jax.random.split(key)
     if cfg.shared_candidates:
-        uniform = jax.random.uniform(share_first(k_u), (cfg.n_samples, gain_dim))
+        uniform = uniform_draws(share_first(k_u), (cfg.n_samples, gain_dim))
     elif safe_anchors is None:
-        uniform = jax.random.uniform(k_u, (cfg.n_samples, gain_dim))
+        uniform = uniform_draws(k_u, (cfg.n_samples, gain_dim))
     else:
         uniform = safe_samples(k_u, cfg.n_samples, safe_anchors, safe_ok, radius)
     jitter = previous[:, None, :] + cfg.jitter_std * jax.random.normal(k_j, (cfg.n_previous, cfg.n_jitter, gain_dim))

@@ -124,6 +124,33 @@ def test_safe_set_samples_stay_within_the_radius_of_a_safe_anchor():
     assert np.asarray(free).std(0).min() > 0.25  # uniform over the box
 
 
+@pytest.mark.parametrize("shape", [(1,), (3, 5), (2048, 2), (333, 6)])
+def test_uniform_draws_are_jax_random_uniform_bit_for_bit(shape):
+    """Raw and typed keys, eagerly, jitted and vmapped over keys."""
+    from occam_jax.search import uniform_draws
+
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    for key in (keys[0], jax.random.key(7)):
+        np.testing.assert_array_equal(uniform_draws(key, shape), jax.random.uniform(key, shape))
+    got = jax.jit(jax.vmap(lambda k: uniform_draws(k, shape)))(keys)
+    np.testing.assert_array_equal(got, jax.vmap(lambda k: jax.random.uniform(k, shape))(keys))
+
+
+def test_safe_set_samples_with_a_traced_radius():
+    """Radius 1 gives the plain uniform draws of the sampler's key; a smaller one stays near a safe anchor,
+    also when the radius is batched under vmap."""
+    from occam_jax.search import safe_samples
+
+    anchors = jnp.asarray([[0.1, 0.1], [0.8, 0.5], [0.5, 0.5]])
+    ok = jnp.asarray([True, True, False])
+    key = jax.random.PRNGKey(1)
+    draw = jax.jit(lambda r: safe_samples(key, 500, anchors, ok, r))
+    np.testing.assert_array_equal(draw(jnp.float32(1.0)), jax.random.uniform(jax.random.split(key)[1], (500, G)))
+    for pts in (draw(jnp.float32(0.05)), jax.vmap(draw)(jnp.asarray([0.05, 1.0]))[0]):
+        dist = np.abs(np.asarray(pts)[:, None, :] - np.asarray(anchors)[None, :2, :]).max(-1).min(-1)
+        assert np.all(dist <= 0.05 + 1e-6)
+
+
 def test_the_safe_set_grows_only_from_gains_that_ran_without_a_crash():
     """Toy robot: crashes when g > 0.6.  Every proposal lies within the trust radius of the warm-start
     gains or of gains that ran safely before it; crashed gains never become centres."""

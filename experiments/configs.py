@@ -181,13 +181,19 @@ PAPER_ROWS = {s: ("F-PACOH", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)
               for s in PAPER_TRIALS}
 
 
+# (beta0, beta_last) of the linear schedule at the paper's trial counts, chosen on validation parameters
+# over the five training seeds' MSE models (`python -m experiments.sensitivity --protocol paper
+# --train-seeds 5`, docs/results.md); a system not listed keeps its default schedule's end points
+PAPER_BETA = {"branin": (0.5, 0.0)}
+
+
 def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
-    """``cfg`` under the paper's protocol; the beta schedule keeps its end points over the new trial count."""
+    """``cfg`` under the paper's protocol (beta schedule: ``PAPER_BETA`` over the new trial count)."""
     if cfg.system in PAPER_TRIALS:
         n, s = PAPER_TRIALS[cfg.system], cfg.search
-        beta_last = s.beta0 + s.beta_step * (cfg.n_trials - 1)
+        beta0, beta_last = PAPER_BETA.get(cfg.system, (s.beta0, s.beta0 + s.beta_step * (cfg.n_trials - 1)))
         # uniform candidates plus only the last chosen gains (no jittered copies of previous optima)
-        search = dataclasses.replace(s, n_previous=1, n_jitter=0, beta_step=(beta_last - s.beta0) / (n - 1))
+        search = dataclasses.replace(s, n_previous=1, n_jitter=0, **_linear_beta(beta0, beta_last, n))
         return cfg.scaled(n_trials=n, search=search, train_seeds=tuple(range(5)))
     return cfg.scaled(test_set="in_distribution", train_seeds=tuple(range(3)))
 

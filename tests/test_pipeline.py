@@ -90,14 +90,16 @@ def test_n_tasks_runs_another_dataset_size_in_its_own_folder(tmp_path):
 
 def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
     """supp. Fig. 1: 100 Branin and 40 Hartmann trials, uniform candidates; Table 11: in-distribution robots."""
-    from experiments.configs import get_config
+    from experiments.configs import PAPER_BETA, get_config
 
+    last = lambda c: c.search.beta0 + c.search.beta_step * (c.n_trials - 1)  # noqa: E731
     for name, trials in (("branin", 100), ("hartmann", 40)):
         base, paper = get_config(name), get_config(name, protocol="paper")
         assert paper.n_trials == trials and len(paper.train_seeds) >= 5
         assert paper.search.n_jitter == 0 and paper.search.n_previous == 1
-        last = lambda c: c.search.beta0 + c.search.beta_step * (c.n_trials - 1)  # noqa: E731
-        assert paper.search.beta0 == base.search.beta0 and np.isclose(last(paper), last(base))
+        # the chosen end points over the paper's trial count, else the default schedule's
+        beta0, beta_last = PAPER_BETA.get(name, (base.search.beta0, last(base)))
+        assert np.isclose(paper.search.beta0, beta0) and np.isclose(last(paper), beta_last)
     robot = get_config("racecar", protocol="paper")
     assert robot.test_set == "in_distribution" and len(robot.train_seeds) >= 3
     with pytest.raises(ValueError, match="protocol"):

@@ -45,7 +45,7 @@ def baselines(cfg, system) -> dict[str, Baseline]:
     if system.history_length * system.history_dim == 0 and system.task_dim == 0:
         fc = FPACOHConfig.for_system(system, **dict(cfg.fpacoh))
         out["fpacoh"] = Baseline("F-PACOH", "fpacoh", make_fpacoh_train(fc), fc,
-                                 lambda model, c: f_pacoh(model, c.n_trials, c.search))
+                                 lambda model, c: f_pacoh(model, c.n_trials, c.search_for("F-PACOH")))
     return out
 
 

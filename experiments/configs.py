@@ -48,6 +48,8 @@ class ExperimentConfig:
     # baselines: (field, value) overrides of ReptileConfig.for_system / FPACOHConfig.for_system
     reptile: tuple = ()
     fpacoh: tuple = ()
+    # (row, beta0, beta_last): a table row whose search runs its own linear beta schedule over n_trials
+    row_beta: tuple = ()
 
     def model_sizes(self) -> dict:
         return dict(hidden=self.hidden, n_bases=self.n_bases, encoder_hidden=self.encoder_hidden,
@@ -55,6 +57,13 @@ class ExperimentConfig:
 
     def scaled(self, **changes) -> "ExperimentConfig":
         return dataclasses.replace(self, **changes)
+
+    def search_for(self, row: str) -> SearchConfig:
+        """The search of table row ``row``: the config's, with the row's own beta schedule if it has one."""
+        for name, beta0, beta_last in self.row_beta:
+            if name == row:
+                return dataclasses.replace(self.search, **_linear_beta(beta0, beta_last, self.n_trials))
+        return self.search
 
 
 # Benchmarks: beta schedule chosen by `python -m experiments.sensitivity` on in-distribution

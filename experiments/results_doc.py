@@ -22,7 +22,7 @@ vectors).  Robot rows give the reported reward (fixed per-system normaliser, a c
 sets on the robots)."""
 
 TABLES = ("table", "search", "loss_comparison", "mass_drop", "friction_sweep", "drifting_grip", "sensitivity",
-          "sensitivity_model_nll")
+          "sensitivity_model_nll", "sensitivity_f_pacoh")
 
 
 def section(folder: Path) -> str:

@@ -154,7 +154,8 @@ def method_builders(cfg: ExperimentConfig, root: Path, system) -> dict[str, Call
             if found is None:
                 return None
             ads, fps = found
-            return Method(tuple(ads), system, tuple(fingerprint(fp, b.row, cfg.search, cfg.n_trials) for fp in fps))
+            return Method(tuple(ads), system,
+                          tuple(fingerprint(fp, b.row, cfg.search_for(b.row), cfg.n_trials) for fp in fps))
 
         return build
 

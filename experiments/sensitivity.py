@@ -36,7 +36,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from experiments import report
+from experiments import baselines, report
 from experiments.configs import PROTOCOLS, get_config
 from experiments.run import commit_label, model_dir, system_of, test_set
 from occam_jax import adapters, checkpoint
@@ -200,6 +200,8 @@ def main(argv=None) -> int:
                     help="score every setting by the mean over the models of the first K training seeds")
     ap.add_argument("--model", default="model", choices=("model", "model_nll"),
                     help="which trained OCCAM model: the MSE phase-2 loss (model) or the NLL one (model_nll)")
+    ap.add_argument("--method", default="OCCAM", choices=("OCCAM", "F-PACOH"),
+                    help="whose schedule: OCCAM's, or F-PACOH's (benchmarks; `make baselines` first)")
     ap.add_argument("--schedules", default=None,
                     help="'b0:b1[:w_s],...' instead of the default grid (w_s: survival weight, default the config's)")
     ap.add_argument("--warm-start", action="store_true", help="trial 0 runs the nominal gains (ExperimentConfig.warm_start)")
@@ -230,6 +232,14 @@ def main(argv=None) -> int:
     system = system_of(cfg)
     models = [checkpoint.load_model(model_dir(root, s, args.model)) for s in cfg.train_seeds[:args.train_seeds]]
     model = models[0]
+    warm = adapters.nominal(system).gains_unit if cfg.warm_start else None
+    if args.method == "F-PACOH":
+        fpacoh = baselines.baselines(cfg, system)["fpacoh"]
+        some = cfg.scaled(train_seeds=cfg.train_seeds[:args.train_seeds])
+        adapters_for = lambda search: baselines.load_adapters(  # noqa: E731
+            some.scaled(search=search), root, system, model_dir, [fpacoh])["F-PACOH"][0]
+    else:
+        adapters_for = lambda search: [adapters.occam(m, search, first_gains=warm) for m in models]  # noqa: E731
     if args.safe or args.safe_test:
         seeds = list(range(100, 100 + args.seeds))
         if args.safe:
@@ -245,7 +255,6 @@ def main(argv=None) -> int:
     val_tasks = jax.vmap(system.sample_task)(jax.random.split(jax.random.PRNGKey(998), n_val))
     test_params, test_tasks = test_set(cfg, system)
     seeds = list(range(100, 100 + args.seeds))
-    warm = adapters.nominal(system).gains_unit if cfg.warm_start else None
     scale = report.BENCH_SCALE.get(system.name, 1.0)
     schedules = ROBOT_SCHEDULES if robot else [(b0, b1) for b0 in BETA0 for b1 in BETA_END]
     if args.schedules:
@@ -260,8 +269,7 @@ def main(argv=None) -> int:
         search = dataclasses.replace(cfg.search, beta0=b0, beta_step=step, survival_weight=w_s)
         row = dict(beta0=b0, beta_last=b1, survival_weight=w_s)
         for name, (p, t) in sets.items():
-            eps = [evaluate(system, adapters.occam(m, search, first_gains=warm), p, t, seeds, cfg.n_trials,
-                            progress=False) for m in models]
+            eps = [evaluate(system, a, p, t, seeds, cfg.n_trials, progress=False) for a in adapters_for(search)]
             if robot:  # higher is better; several training seeds: the mean of their means
                 scores = [robot_score(ep, cfg.last_k) for ep in eps]
                 mean = float(np.mean([m for _, m in scores]))
@@ -289,10 +297,11 @@ def main(argv=None) -> int:
     for r in rows:
         r["chosen"] = "<-" if r is best else ""
         r.pop("_validation"), r.pop("_test", None)
-    name = "sensitivity" if args.model == "model" else f"sensitivity_{args.model}"
+    who = args.model if args.method == "OCCAM" else "f_pacoh"
+    name = "sensitivity" if who == "model" else f"sensitivity_{who}"
     command = "python -m experiments.sensitivity " + " ".join(sys.argv[1:] if argv is None else argv)
     md = report.write_table(rows, root / name,
-                            f"{system.name} ({args.model}, {len(models)} training seed(s)): beta schedule (linear "
+                            f"{system.name} ({who}, {args.train_seeds} training seed(s)): beta schedule (linear "
                             f"beta0 -> beta_last over {cfg.n_trials} trials) and survival weight, chosen on "
                             f"validation\n\nMade by `{command}` at commit `{commit_label()}`.")
     print(md)

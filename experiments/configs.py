@@ -193,7 +193,11 @@ PAPER_ROWS = {s: ("F-PACOH", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)
 # (beta0, beta_last) of the linear schedule at the paper's trial counts, chosen on validation parameters
 # over the five training seeds' MSE models (`python -m experiments.sensitivity --protocol paper
 # --train-seeds 5`, docs/results.md); a system not listed keeps its default schedule's end points
-PAPER_BETA = {"branin": (0.5, 0.0)}
+PAPER_BETA = {"branin": (0.5, 0.0), "hartmann": (1.0, -1.0)}
+# rows with their own schedule at the paper's trial counts, each chosen on the same validation parameters
+# (`--model model_nll` over five trainings, `--method F-PACOH` over three on Branin and two on Hartmann)
+PAPER_ROW_BETA = {"branin": (("OCCAM (NLL loss)", 2.0, -0.5), ("F-PACOH", 2.0, 0.0)),
+                  "hartmann": (("OCCAM (NLL loss)", 0.5, -0.5), ("F-PACOH", 2.0, 0.0))}
 
 
 def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
@@ -203,7 +207,8 @@ def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
         beta0, beta_last = PAPER_BETA.get(cfg.system, (s.beta0, s.beta0 + s.beta_step * (cfg.n_trials - 1)))
         # uniform candidates plus only the last chosen gains (no jittered copies of previous optima)
         search = dataclasses.replace(s, n_previous=1, n_jitter=0, **_linear_beta(beta0, beta_last, n))
-        return cfg.scaled(n_trials=n, search=search, train_seeds=tuple(range(5)))
+        return cfg.scaled(n_trials=n, search=search, train_seeds=tuple(range(5)),
+                          row_beta=PAPER_ROW_BETA.get(cfg.system, ()))
     return cfg.scaled(test_set="in_distribution", train_seeds=tuple(range(3)))
 
 

@@ -169,7 +169,8 @@ def method_builders(cfg: ExperimentConfig, root: Path, system) -> dict[str, Call
     }
     if cfg.search.safe_mode:  # the paper's search beside the safe mode
         out["OCCAM (paper)"] = learned(adapters.occam, search=cfg.search.paper())
-    out["OCCAM (NLL loss)"] = learned(adapters.occam, "model_nll", optional=True)
+    out["OCCAM (NLL loss)"] = learned(adapters.occam, "model_nll", search=cfg.search_for("OCCAM (NLL loss)"),
+                                      optional=True)
     if system.is_robot:  # the fixed-gain baselines: nominal gains, on the system and on its controller variants
         for name, variant in {"Nominal": system, **system.baseline_variants()}.items():
             out[name] = lambda name=name, variant=variant: Method((adapters.nominal(variant),), variant,

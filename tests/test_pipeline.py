@@ -100,6 +100,10 @@ def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
         # the chosen end points over the paper's trial count, else the default schedule's
         beta0, beta_last = PAPER_BETA.get(name, (base.search.beta0, last(base)))
         assert np.isclose(paper.search.beta0, beta0) and np.isclose(last(paper), beta_last)
+        for row, b0, b1 in paper.row_beta:  # a row's own schedule spans the paper's trials too
+            own = paper.scaled(search=paper.search_for(row))
+            assert np.isclose(own.search.beta0, b0) and np.isclose(last(own), b1)
+        assert paper.search_for("Reptile") == paper.search
     robot = get_config("racecar", protocol="paper")
     assert robot.test_set == "in_distribution" and len(robot.train_seeds) >= 3
     with pytest.raises(ValueError, match="protocol"):

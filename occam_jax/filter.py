@@ -8,7 +8,7 @@ formed) and symmetrised.  ``filter_sequence`` recomputes each step in the backwa
 of storing its intermediates.
 
 The matrices are tiny (B <= 15, M <= 5) and training vmaps the filter over tasks and seeds.
-Small products are therefore written as broadcast multiply-and-sum and the M x M Cholesky solve
+Small products are therefore written as broadcast multiply-and-sum and the M x M Cholesky whitening
 is unrolled, so that XLA fuses them into loops over the batch instead of calling a matrix kernel
 (or LAPACK) per task; larger products (every product at B = 15) stay dots.
 """
@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-# largest M x M system solved by the unrolled Cholesky; larger ones use LAPACK
+# largest M x M system whitened by the unrolled Cholesky; larger ones use LAPACK
 UNROLL_MAX = 8
 # largest product n k m written as a multiply-and-sum (n_bases 5: every product; 15: none, the fused
 # products then cost more than the dots under a seed vmap)
@@ -68,26 +68,8 @@ def _forward_rows(L, b) -> list:
     return z
 
 
-def _cho_solve_unrolled(L, b):
-    """Solve (L L^T) x = b for L (n, n) lower, b (n, k): forward then backward substitution."""
-    n = L.shape[-1]
-    z = _forward_rows(L, b)
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (z[i] - sum(L[..., k, i, None] * x[k] for k in range(i + 1, n))) / L[..., i, i, None]
-    return jnp.stack(x, -2)
-
-
 def _regularised(a, jitter: float):
     return symmetrise(a) + jitter * jnp.eye(a.shape[-1], dtype=a.dtype)
-
-
-def psd_solve(a, b, jitter: float = 1e-6):
-    """Solve a x = b for symmetric positive definite a (n, n) and b (n, k) via Cholesky."""
-    a = _regularised(a, jitter)
-    if a.shape[-1] <= UNROLL_MAX:
-        return _cho_solve_unrolled(_cholesky_unrolled(a), b)
-    return jsl.cho_solve((jnp.linalg.cholesky(a), True), b)
 
 
 def whiten(a, b, jitter: float = 1e-6):
@@ -128,8 +110,8 @@ def innovation_distance(belief: Belief, phi, y, Q, R):
     Under the model it is chi-squared with M degrees of freedom: a gate on it rejects outliers.
     """
     innovation = y - jnp.sum(phi * belief.mean[:, None], 0)
-    S = symmetrise(matmul(phi.T, matmul(belief.cov + Q, phi)) + R)
-    return jnp.sum(innovation * psd_solve(S, innovation[:, None])[:, 0])
+    S = matmul(phi.T, matmul(belief.cov + Q, phi)) + R
+    return jnp.sum(whiten(S, innovation[:, None]) ** 2)
 
 
 def masked_update(belief: Belief, phi, y, Q, R, valid) -> Belief:

@@ -279,7 +279,7 @@ def main(argv=None) -> int:
                 finals = [ep.metrics[..., -cfg.last_k:, 0].mean(-1) * scale for ep in eps]
                 final = np.concatenate([f.ravel() for f in finals])
                 row[f"{name} last-{cfg.last_k}"] = f"{final.mean():.3g} ± {final.std():.3g}"
-                if len(models) > 1:
+                if args.train_seeds > 1:
                     per_seed = np.asarray([f.mean() for f in finals])
                     row[f"{name} between training seeds"] = f"{per_seed.mean():.3g} ± {per_seed.std():.3g}"
                 row[f"_{name}"] = float(final.mean())

@@ -110,11 +110,10 @@ CONFIGS = {
         n_trials=20,  # 20 segments of 75 waypoints = 5 laps
         # chosen on validation (results/racecar/sensitivity.md): a constant mild risk aversion, and a
         # crash valued at 10 reward units (~ the reward of the 10-20 segments a crash forfeits).
-        # Safe mode (docs/safety.md, chosen on validation vehicles): only gains whose predicted survival
-        # minus one posterior std is >= 0.95, else the safest gains already run without a crash;
-        # search.paper() is the paper's method.
-        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=10.0, min_survival=0.95,
-                            survival_kappa=1.0),
+        # Safe mode (docs/safety.md, chosen on validation vehicles): once a lap segment was driven
+        # without a crash, only gains predicted better than the best such gains at one posterior std,
+        # else those gains again; search.paper() is the paper's method.
+        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=10.0, improve_kappa=1.0),
         x_per_trial=75 / 300,
         x_label="laps driven",
         embed_param=2,  # friction limit
@@ -138,11 +137,12 @@ CONFIGS = {
         n_trials=20,  # as the real-Crazyflie runs of the paper
         # chosen on validation (results/quadrotor/sensitivity.md): constant mild risk aversion and the
         # nominal gains at trial 0 (validation 0.963 vs 0.761 without them).  Safe mode (docs/safety.md,
-        # chosen on validation vehicles): candidates within 0.1 (normalised) of gains already flown
-        # without a crash, P(survive) - 1 std >= 0.8 else the safest gains flown, survival at 10 reward
-        # units; search.paper() is the search without the safe mode.
+        # chosen on validation vehicles): candidates within 0.2 (normalised) of gains already flown
+        # without a crash, P(survive) - 1 std >= 0.8, and predicted better than the best gains flown at
+        # one posterior std, else those gains again; survival at 10 reward units; search.paper() is the
+        # search without the safe mode.
         search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=10.0, min_survival=0.8,
-                            survival_kappa=1.0, trust_radius=0.1),
+                            survival_kappa=1.0, trust_radius=0.2, improve_kappa=1.0),
         warm_start=True,
         x_per_trial=4.0,
         x_label="flight time (s)",

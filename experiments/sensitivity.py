@@ -67,6 +67,19 @@ SAFE_GRID = (
     ("trust 0.1 + chance 0.8, kappa 1, w_s 10",
      dict(trust_radius=0.1, min_survival=0.8, survival_kappa=1.0, survival_weight=10.0), None),
     ("trust 0.05 + chance 0.9, kappa 1", dict(trust_radius=0.05, min_survival=0.9, survival_kappa=1.0), None),
+    ("improve 0", dict(improve_kappa=0.0), None),
+    ("improve 1", dict(improve_kappa=1.0), None),
+    ("improve 2", dict(improve_kappa=2.0), None),
+    ("improve 1 + chance 0.8, kappa 1", dict(improve_kappa=1.0, min_survival=0.8, survival_kappa=1.0), None),
+    ("improve 1 + trust 0.1 + chance 0.8, kappa 1",
+     dict(improve_kappa=1.0, trust_radius=0.1, min_survival=0.8, survival_kappa=1.0), None),
+    ("improve 0.5 + trust 0.1 + chance 0.8, kappa 1",
+     dict(improve_kappa=0.5, trust_radius=0.1, min_survival=0.8, survival_kappa=1.0), None),
+    ("improve 1 + trust 0.2 + chance 0.8, kappa 1",
+     dict(improve_kappa=1.0, trust_radius=0.2, min_survival=0.8, survival_kappa=1.0), None),
+    ("improve 2 + trust 0.1 + chance 0.8, kappa 1",
+     dict(improve_kappa=2.0, trust_radius=0.1, min_survival=0.8, survival_kappa=1.0), None),
+    ("improve 1 + chance 0.95, kappa 1", dict(improve_kappa=1.0, min_survival=0.95, survival_kappa=1.0), None),
     ("warm + trust 0.1", dict(trust_radius=0.1), True),
     ("warm + trust 0.2 + chance 0.8", dict(trust_radius=0.2, min_survival=0.8), True),
 )
@@ -143,12 +156,12 @@ def safe_grid(cfg, system, model, root: Path, seeds, n_val: int, only=None) -> s
         checks.append(survival_mismatches(system, ep))
         stats.append(st)
         rows.append(dict(setting=label, min_survival=search.min_survival, survival_kappa=search.survival_kappa,
-                         trust_radius=search.trust_radius, survival_weight=search.survival_weight,
-                         warm_start=warm, **_fmt(st)))
+                         trust_radius=search.trust_radius, improve_kappa=search.improve_kappa,
+                         survival_weight=search.survival_weight, warm_start=warm, **_fmt(st)))
         print(f"[safe] {label}: {_fmt(st)} ({time.time() - t0:.0f} s)", flush=True)
     best = choose_safe(stats, nominal)
-    rows.append(dict(setting="Nominal", min_survival="-", survival_kappa="-", trust_radius="-", survival_weight="-",
-                     warm_start="-", **_fmt(nominal)))
+    rows.append(dict(setting="Nominal", min_survival="-", survival_kappa="-", trust_radius="-", improve_kappa="-",
+                     survival_weight="-", warm_start="-", **_fmt(nominal)))
     for i, r in enumerate(rows):
         r["chosen"] = "<-" if i == best else ""
     bad, total = (sum(c[j] for c in checks) for j in (0, 1))

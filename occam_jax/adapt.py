@@ -16,11 +16,12 @@ model without task features or history the basis network then evaluates them onc
 instead of once per robot (1,024 Branin robots: about 4x faster on a 2-core CPU).
 
 Safe mode (robots).  ``AdaptConfig(search=SearchConfig(min_survival=..., survival_kappa=...,
-trust_radius=...))`` turns on the chance constraint on the predicted survival probability and the
-safe set around gains that already ran without a crash (``occam_jax.search``); the robots'
-validated settings are the ``search`` of ``experiments/configs.py``, and ``search.paper()`` is the
-paper's method.  ``info`` reports ``safe_mode``, the predicted survival of the chosen gains and
-whether the fallback to the safest known gains was used.
+trust_radius=..., improve_kappa=...))`` turns on the chance constraint on the predicted survival
+probability, the safe set around gains that already ran without a crash and the improvement
+constraint over the best of those gains (``occam_jax.search``); the robots' validated settings
+are the ``search`` of ``experiments/configs.py``, and ``search.paper()`` is the paper's method.
+``info`` reports ``safe_mode``, the predicted survival of the chosen gains and whether the
+fallback (the incumbent, or the safest known gains) was used.
 
 Bad input.  Called eagerly on concrete values it raises ``ValueError`` naming the problem (wrong
 shapes, a batch passed without ``vmap``, Python lists, NaN/inf metrics, gains, history or task,

@@ -13,6 +13,15 @@ the safest *known* gains: of the previous gains that ran without a crash, the on
 lower bound (``fallback`` in the info); with no such gains yet, the candidate with the highest lower
 bound.  :meth:`SearchConfig.paper` is the same search with the safe mode off (the paper's method).
 
+Improvement constraint (``improve_kappa`` finite, robots): the incumbent is the known-safe gains
+(previous gains that ran without a crash) with the highest posterior mean objective.  A candidate
+is eligible only when its predicted improvement over the incumbent, c . (Phi(g) - Phi(g_inc))^T w,
+is positive at ``improve_kappa`` posterior standard deviations of that difference (the difference's
+own std, so the uncertainty the two share cancels); when none is, the incumbent is run again
+(``fallback``).  A robot that starts from gains it trusts (the warm start) thus leaves them only
+for gains the posterior says are better, and returns to them when an excursion disappoints.
+``improve_kappa = -inf`` switches it off; with no known-safe gains yet it is inactive.
+
 Safe set (``trust_radius < 1``): the uniform candidates are drawn inside L-inf balls of that
 radius around gains already run without a crash (and the warm-start gains), so the explored set
 starts at known-safe gains and grows with every safe observation; with no safe gains yet they
@@ -46,7 +55,8 @@ from flax import struct
 from occam_jax.filter import Belief
 from occam_jax.model import OccamModel
 
-_HYPER_FIELDS = ("beta0", "beta_step", "survival_weight", "min_survival", "survival_kappa", "trust_radius")
+_HYPER_FIELDS = ("beta0", "beta_step", "survival_weight", "min_survival", "survival_kappa", "trust_radius",
+                 "improve_kappa")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +74,7 @@ class SearchConfig:
     min_survival: float = 0.0  # safe mode: chance-constraint threshold on P(survive); 0 = off
     survival_kappa: float = 0.0  # safe mode: posterior stds subtracted from P(survive)
     trust_radius: float = 1.0  # safe set: uniform candidates within this L-inf radius of gains run safely; 1 = off
+    improve_kappa: float = -math.inf  # safe mode: posterior stds by which a candidate must beat the incumbent
     shared_candidates: bool = False  # under vmap: the batch's first key draws everyone's uniform candidates
     score_chunk: int = 256  # uniform candidates scored per step of a loop (0 = all at once)
 
@@ -73,6 +84,8 @@ class SearchConfig:
                              f"{self.n_samples}, {self.n_previous}, {self.score_chunk}")
         if not 0.0 <= self.min_survival <= 1.0:
             raise ValueError(f"min_survival must lie in [0, 1], got {self.min_survival}")
+        if math.isnan(self.improve_kappa) or self.improve_kappa == math.inf:
+            raise ValueError(f"improve_kappa must be a number or -inf (off), got {self.improve_kappa}")
         if not 0.0 < self.trust_radius <= 1.0:
             raise ValueError(f"trust_radius must lie in (0, 1], got {self.trust_radius}")
         if self.shared_candidates and self.trust_radius < 1.0:
@@ -81,12 +94,13 @@ class SearchConfig:
 
     @property
     def safe_mode(self) -> bool:
-        """Whether the chance constraint or the safe set is on."""
-        return self.min_survival > 0.0 or self.trust_radius < 1.0
+        """Whether the chance constraint, the improvement constraint or the safe set is on."""
+        return self.min_survival > 0.0 or self.trust_radius < 1.0 or self.improve_kappa > -math.inf
 
     def paper(self) -> "SearchConfig":
-        """The same search with the safe mode off: the paper's method (chance constraint and safe set off)."""
-        return dataclasses.replace(self, min_survival=0.0, survival_kappa=0.0, trust_radius=1.0)
+        """The same search with the safe mode off: the paper's method (every constraint and the safe set off)."""
+        return dataclasses.replace(self, min_survival=0.0, survival_kappa=0.0, trust_radius=1.0,
+                                   improve_kappa=-math.inf)
 
     @property
     def n_candidates(self) -> int:
@@ -111,6 +125,7 @@ class SearchHyper:
     min_survival: jax.Array
     survival_kappa: jax.Array
     trust_radius: jax.Array
+    improve_kappa: jax.Array
 
     def beta(self, trial):
         return self.beta0 + self.beta_step * jnp.asarray(trial, jnp.float32)
@@ -179,16 +194,31 @@ def survival_bound(model: OccamModel, belief: Belief, phi, kappa):
     return jnp.clip(p, 0.0, 1.0), jnp.clip(p - kappa * s * sd, 0.0, 1.0)
 
 
-def _score(model, belief, task, latent, beta, gains_unit, hyper: SearchHyper):
-    """(score, reward mean, reward std, survival lower bound, survival mean), each (N,)."""
+def _score(model, belief, task, latent, beta, gains_unit, hyper: SearchHyper, inc=None):
+    """(score, reward mean, reward std, survival lower bound, survival mean, improvement bound), each (N,).
+
+    ``inc`` (the incumbent's Phi (B, M), () bool active) or None: the improvement bound is the objective's predicted
+    gain over the incumbent minus ``improve_kappa`` stds of that gain; +inf where the constraint is inactive.
+    """
     phi = model.phi_unit(gains_unit, task, latent)
+    c = objective_weights(model, hyper.survival_weight)
     mean, std = _moments(phi, belief, jnp.asarray(model.config.cost_weights))
-    o_mean, o_std = _moments(phi, belief, objective_weights(model, hyper.survival_weight))
+    o_mean, o_std = _moments(phi, belief, c)
     p, p_low = survival_bound(model, belief, phi, hyper.survival_kappa)
-    return o_mean + beta * o_std, mean, std, p_low, p
+    inactive = jnp.full(mean.shape, jnp.inf, mean.dtype)
+    if inc is None:
+        return o_mean + beta * o_std, mean, std, p_low, p, inactive
+    phi_inc, active = inc
+
+    def bound(phi):
+        d_mean, d_std = _moments(phi - phi_inc, belief, c)
+        return d_mean - hyper.improve_kappa * d_std
+
+    imp = jax.lax.cond(active, bound, lambda _: inactive, phi)
+    return o_mean + beta * o_std, mean, std, p_low, p, imp
 
 
-def _score_chunked(model, belief, task, latent, beta, gains_unit, hyper: SearchHyper, chunk: int):
+def _score_chunked(model, belief, task, latent, beta, gains_unit, hyper: SearchHyper, chunk: int, inc=None):
     """``_score`` of (N, G) candidates in a loop over blocks of ``chunk`` rows (the rest scored at once).
 
     Under vmap over many robots a block's network activations stay in cache, where scoring all
@@ -197,17 +227,39 @@ def _score_chunked(model, belief, task, latent, beta, gains_unit, hyper: SearchH
     n = gains_unit.shape[0]
     n_blocks = n // chunk if chunk else 0
     if n_blocks < 2:
-        return _score(model, belief, task, latent, beta, gains_unit, hyper)
+        return _score(model, belief, task, latent, beta, gains_unit, hyper, inc)
 
     def block(i):
         pts = jax.lax.dynamic_slice_in_dim(gains_unit, i * chunk, chunk)
-        return _score(model, belief, task, latent, beta, pts, hyper)
+        return _score(model, belief, task, latent, beta, pts, hyper, inc)
 
     out = [o.reshape(-1) for o in jax.lax.map(block, jnp.arange(n_blocks))]
     if n_blocks * chunk < n:
-        rest = _score(model, belief, task, latent, beta, gains_unit[n_blocks * chunk:], hyper)
+        rest = _score(model, belief, task, latent, beta, gains_unit[n_blocks * chunk:], hyper, inc)
         out = [jnp.concatenate([o, r]) for o, r in zip(out, rest)]
     return tuple(out)
+
+
+def incumbent(model, belief, task, latent, previous, known, hyper: SearchHyper):
+    """The improvement constraint's incumbent among ``previous`` (K, G) gains, ``known`` (K,) to have run
+    without a crash: (index (), Phi (B, M), active ()).  Active when the constraint is on and one is known.
+
+    The incumbent has the highest posterior mean of the search objective c . y.
+    """
+    on = (hyper.improve_kappa > -jnp.inf) & jnp.any(known)
+
+    def find(_):
+        phi = model.phi_unit(previous, task, latent)
+        m, _ = _moments(phi, belief, objective_weights(model, hyper.survival_weight))
+        i = jnp.argmax(jnp.where(known, m, -jnp.inf))
+        return i, phi[i]
+
+    def none(_):
+        shape = jax.eval_shape(model.phi_unit, previous[:1], task, latent)
+        return jnp.zeros((), jnp.int32), jnp.zeros(shape.shape[1:], shape.dtype)
+
+    i, phi_inc = jax.lax.cond(on, find, none, None)
+    return i, phi_inc, on
 
 
 _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
@@ -342,19 +394,24 @@ def refine(model, belief, task, latent, beta, starts, cfg: SearchConfig, hyper: 
     return out
 
 
-def select(score, valid, p_low, min_survival, known_safe=None):
+def select(score, valid, p_low, min_survival, known_safe=None, improve=None, incumbent_index=None):
     """Index of the best eligible candidate and whether the fallback was used.
 
-    Eligible: ``valid`` and ``p_low >= min_survival``.  When no candidate is eligible, the fallback
-    is the safest known gains: of the ``known_safe`` candidates (gains that already ran without a
-    crash), the one with the highest ``p_low``; when there are none, the valid candidate with the
-    highest ``p_low``.
+    Eligible: ``valid``, ``p_low >= min_survival`` and (with ``improve`` given) ``improve >= 0``.  When no
+    candidate is eligible, the fallback is ``incumbent_index`` where that is >= 0 (the improvement
+    constraint is active), else the safest known gains: of the ``known_safe`` candidates (gains that
+    already ran without a crash), the one with the highest ``p_low``; when there are none, the valid
+    candidate with the highest ``p_low``.
     """
     safe = valid & (p_low >= min_survival)
+    if improve is not None:
+        safe = safe & (improve >= 0.0)
     fallback = ~jnp.any(safe)
     best = jnp.argmax(jnp.where(safe, score, -jnp.inf))
     pool = valid if known_safe is None else jnp.where(jnp.any(valid & known_safe), valid & known_safe, valid)
     safest = jnp.argmax(jnp.where(pool, p_low, -jnp.inf))
+    if incumbent_index is not None:
+        safest = jnp.where(incumbent_index >= 0, incumbent_index, safest)
     return jnp.where(fallback, safest, best), fallback
 
 
@@ -372,23 +429,26 @@ def search(model: OccamModel, belief: Belief, task, latent, previous, previous_v
     uniform, local, local_valid = candidate_blocks(key, model.config.gain_dim, previous, previous_valid, cfg,
                                                    safe_anchors, safe_ok, hyper.trust_radius)
     blocks = [uniform, local]
-    score, mean, std, p_low, p = (jnp.concatenate(z) for z in zip(
-        _score_chunked(model, belief, task, latent, beta, uniform, hyper, cfg.score_chunk),
-        _score(model, belief, task, latent, beta, local, hyper)))
-    valid = jnp.concatenate([jnp.ones(cfg.n_samples, bool), local_valid])
-    known = None
+    known, inc = None, None
     if previous_safe is not None:
-        known = jnp.zeros(score.shape[0], bool).at[cfg.n_samples:cfg.n_samples + cfg.n_previous].set(
-            previous_safe & previous_valid)
+        known_previous = previous_safe & previous_valid
+        known = jnp.zeros(cfg.n_candidates, bool).at[cfg.n_samples:cfg.n_samples + cfg.n_previous].set(known_previous)
+        i_inc, phi_inc, active = incumbent(model, belief, task, latent, previous, known_previous, hyper)
+        inc = (phi_inc, active)
+    score, mean, std, p_low, p, imp = (jnp.concatenate(z) for z in zip(
+        _score_chunked(model, belief, task, latent, beta, uniform, hyper, cfg.score_chunk, inc),
+        _score(model, belief, task, latent, beta, local, hyper, inc)))
+    valid = jnp.concatenate([jnp.ones(cfg.n_samples, bool), local_valid])
     if cfg.refine_top_k > 0:
         _, top = jax.lax.top_k(jnp.where(valid, score, -jnp.inf), cfg.refine_top_k)
         refined = refine(model, belief, task, latent, beta, take_rows(blocks, top), cfg, hyper)
-        extra = _score(model, belief, task, latent, beta, refined, hyper)
+        extra = _score(model, belief, task, latent, beta, refined, hyper, inc)
         blocks.append(refined)
         valid = jnp.concatenate([valid, jnp.ones(cfg.refine_top_k, bool)])
-        score, mean, std, p_low, p = (jnp.concatenate(z) for z in zip((score, mean, std, p_low, p), extra))
+        score, mean, std, p_low, p, imp = (jnp.concatenate(z) for z in zip((score, mean, std, p_low, p, imp), extra))
         if known is not None:
             known = jnp.concatenate([known, jnp.zeros(cfg.refine_top_k, bool)])
-    best, fallback = select(score, valid, p_low, hyper.min_survival, known)
+    fallback_index = None if inc is None else jnp.where(inc[1], cfg.n_samples + i_inc, -1)
+    best, fallback = select(score, valid, p_low, hyper.min_survival, known, imp, fallback_index)
     return take_rows(blocks, best), AdaptInfo(score[best], mean[best], std[best], jnp.asarray(beta, jnp.float32),
                                               p[best], fallback)

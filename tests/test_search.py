@@ -311,3 +311,63 @@ def test_scoring_in_blocks_matches_scoring_at_once():
 def test_shared_candidates_exclude_the_safe_set():
     with pytest.raises(ValueError, match="safe set"):
         SearchConfig(shared_candidates=True, trust_radius=0.5)
+
+
+class KnownImprovement:
+    """A toy model with known posterior: reward y0 = w0 g0 + w1 (w1 an offset every gain shares) and
+    survival y1 = w2 (every gain survives)."""
+
+    def __init__(self):
+        from types import SimpleNamespace
+
+        self.config = SimpleNamespace(gain_dim=2, n_metrics=2, n_bases=3, cost_weights=(1.0, 0.0), survival_metric=1)
+        self.scalers = SimpleNamespace(metric_mean=jnp.zeros(2), metric_std=jnp.ones(2))
+
+    def phi_unit(self, g, task, latent):
+        phi = jnp.zeros(g.shape[:1] + (3, 2))
+        return phi.at[:, 0, 0].set(g[:, 0]).at[:, 1, 0].set(1.0).at[:, 2, 1].set(1.0)
+
+
+@jax.jit
+def _jit_improvement_search(hyper, previous_safe, key, belief):
+    prev = jnp.zeros((32, 2)).at[:2].set(jnp.asarray([[0.6, 0.5], [0.2, 0.5]]))
+    valid = jnp.arange(32) < 2
+    safe = valid & previous_safe
+    g, info = search(KnownImprovement(), belief, jnp.zeros(0), jnp.zeros(0), prev, valid, 0.0, key, _SIZES, hyper,
+                     safe_anchors=prev, safe_ok=safe, previous_safe=safe)
+    pts, ok = candidates(key, 2, prev, valid, _SIZES, prev, safe, 1.0)  # the same candidates
+    return g, info, jnp.max(jnp.where(ok, pts[:, 0], -1.0))
+
+
+def test_improvement_constraint_on_a_known_posterior():
+    """Gains beat the incumbent g_inc with posterior probability P((g0 - g_inc) w0 > 0); w0 ~ N(1, 0.1^2), so
+    every gain above the incumbent qualifies iff kappa * 0.1 < 1.  The shared offset w1 (std 10) cancels in
+    the difference.  Otherwise the incumbent (the known-safe gains with the best posterior mean) is run."""
+    belief = Belief(jnp.asarray([1.0, 0.0, 1.0]), jnp.diag(jnp.asarray([0.01, 100.0, 0.0])))
+    both, second = jnp.asarray([True, True] + [False] * 30), jnp.asarray([False, True] + [False] * 30)
+
+    def run(kappa, safe, key=0):
+        h = dataclasses.replace(_SIZES, improve_kappa=kappa).hyper()
+        return _jit_improvement_search(h, safe, jax.random.PRNGKey(key), belief)
+
+    for key in range(2):
+        g, info, top = run(5.0, both, key)  # kappa sigma = 0.5: the best candidate qualifies
+        np.testing.assert_allclose(g[0], top, atol=1e-6)
+        assert not bool(info.fallback) and float(top) > 0.6
+        g, info, _ = run(-np.inf, both, key)  # off
+        np.testing.assert_allclose(g[0], top, atol=1e-6)
+    g, info, _ = run(20.0, both)  # kappa sigma = 2: no gain is better with that confidence -> the incumbent
+    np.testing.assert_allclose(g, [0.6, 0.5])
+    assert bool(info.fallback)
+    g, info, _ = run(20.0, second)  # 0.6 crashed: the incumbent is 0.2, although 0.6 is predicted better
+    np.testing.assert_allclose(g, [0.2, 0.5])
+    assert bool(info.fallback)
+    g, info, top = run(20.0, jnp.zeros(32, bool))  # nothing known safe: the constraint is inactive
+    np.testing.assert_allclose(g[0], top, atol=1e-6)
+    assert not bool(info.fallback)
+
+
+def test_improve_kappa_is_checked():
+    with pytest.raises(ValueError, match="improve_kappa"):
+        SearchConfig(improve_kappa=float("nan"))
+    assert SearchConfig(improve_kappa=1.0).safe_mode and not SearchConfig(improve_kappa=1.0).paper().safe_mode

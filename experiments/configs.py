@@ -62,7 +62,7 @@ class ExperimentConfig:
         """The search of table row ``row``: the config's, with the row's own beta schedule if it has one."""
         for name, beta0, beta_last in self.row_beta:
             if name == row:
-                return dataclasses.replace(self.search, **_linear_beta(beta0, beta_last, self.n_trials))
+                return dataclasses.replace(self.search, **linear_beta(beta0, beta_last, self.n_trials))
         return self.search
 
 
@@ -72,8 +72,9 @@ class ExperimentConfig:
 _N_TRIALS = 20
 
 
-def _linear_beta(beta0: float, beta_last: float, n_trials: int = _N_TRIALS) -> dict:
-    return dict(beta0=beta0, beta_step=(beta_last - beta0) / (n_trials - 1))
+def linear_beta(beta0: float, beta_last: float, n_trials: int = _N_TRIALS) -> dict:
+    """The SearchConfig fields of the linear schedule from ``beta0`` at trial 0 to ``beta_last`` at the last trial."""
+    return dict(beta0=beta0, beta_step=(beta_last - beta0) / max(n_trials - 1, 1))
 
 
 # Search: 2048 uniform candidates (the original's num_search_samples hint) plus the previous
@@ -88,14 +89,14 @@ CONFIGS = {
         # 8 tasks per Adam step at lr 1e-3 instead of one task per step at 1e-4: the same number of
         # task visits per epoch, 8x fewer sequential steps (the 2 s/epoch target).
         train=TrainConfig(phase1_epochs=50, phase2_epochs=45, phase1_lr=1e-3, phase2_lr=1e-3, tasks_per_step=8),
-        search=SearchConfig(**_SEARCH, **_linear_beta(1.0, -1.0)),
+        search=SearchConfig(**_SEARCH, **linear_beta(1.0, -1.0)),
     ),
     "hartmann": ExperimentConfig(
         system="hartmann",
         hidden=(32, 32, 32),
         n_bases=15,
         train=TrainConfig(phase1_epochs=75, phase2_epochs=45, phase1_lr=1e-3, phase2_lr=1e-3, tasks_per_step=8),
-        search=SearchConfig(**_SEARCH, **_linear_beta(0.5, 0.0)),
+        search=SearchConfig(**_SEARCH, **linear_beta(0.5, 0.0)),
     ),
     "racecar": ExperimentConfig(
         system="racecar",
@@ -113,7 +114,7 @@ CONFIGS = {
         # Safe mode (docs/safety.md, chosen on validation vehicles): once a lap segment was driven
         # without a crash, only gains predicted better than the best such gains at one posterior std,
         # else those gains again; search.paper() is the paper's method.
-        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=10.0, improve_kappa=1.0),
+        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0, improve_kappa=1.0),
         x_per_trial=75 / 300,
         x_label="laps driven",
         embed_param=2,  # friction limit
@@ -141,7 +142,7 @@ CONFIGS = {
         # without a crash, P(survive) - 1 std >= 0.8, and predicted better than the best gains flown at
         # one posterior std, else those gains again; survival at 10 reward units; search.paper() is the
         # search without the safe mode.
-        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=10.0, min_survival=0.8,
+        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0, min_survival=0.8,
                             survival_kappa=1.0, trust_radius=0.2, improve_kappa=1.0),
         warm_start=True,
         x_per_trial=4.0,
@@ -166,7 +167,7 @@ CONFIGS = {
         seeds=(0, 1, 2),
         n_trials=20,
         # the race car's validated choice (a validation grid here would cost ~4 min per setting)
-        search=SearchConfig(**_SEARCH, **_linear_beta(-0.5, -0.5), survival_weight=10.0),
+        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0),
         x_per_trial=3.0,
         x_label="time (s)",
         embed_param=0,  # payload
@@ -206,7 +207,7 @@ def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
         n, s = PAPER_TRIALS[cfg.system], cfg.search
         beta0, beta_last = PAPER_BETA.get(cfg.system, (s.beta0, s.beta0 + s.beta_step * (cfg.n_trials - 1)))
         # uniform candidates plus only the last chosen gains (no jittered copies of previous optima)
-        search = dataclasses.replace(s, n_previous=1, n_jitter=0, **_linear_beta(beta0, beta_last, n))
+        search = dataclasses.replace(s, n_previous=1, n_jitter=0, **linear_beta(beta0, beta_last, n))
         return cfg.scaled(n_trials=n, search=search, train_seeds=tuple(range(5)),
                           row_beta=PAPER_ROW_BETA.get(cfg.system, ()))
     return cfg.scaled(test_set="in_distribution", train_seeds=tuple(range(3)))

@@ -274,10 +274,15 @@ def git(*args) -> str:
         return ""
 
 
+def commit_state() -> tuple[str, bool]:
+    """(short commit of the working tree, whether tracked files have uncommitted changes)."""
+    return git("rev-parse", "--short", "HEAD"), bool(git("status", "--porcelain", "--untracked-files=no"))
+
+
 def commit_label() -> str:
     """The short commit of the working tree, marked when tracked files have uncommitted changes."""
-    dirty = " (with uncommitted changes)" if git("status", "--porcelain", "--untracked-files=no") else ""
-    return git("rev-parse", "--short", "HEAD") + dirty
+    commit, dirty = commit_state()
+    return commit + (" (with uncommitted changes)" if dirty else "")
 
 
 def write_provenance(cfg: ExperimentConfig, root: Path) -> None:
@@ -285,9 +290,9 @@ def write_provenance(cfg: ExperimentConfig, root: Path) -> None:
     import os
     import platform
 
+    commit, dirty = commit_state()
     (root / "provenance.json").write_text(json.dumps(dict(
-        command="python -m experiments.run " + " ".join(sys.argv[1:]), commit=git("rev-parse", "--short", "HEAD"),
-        dirty=bool(git("status", "--porcelain", "--untracked-files=no")),
+        command="python -m experiments.run " + " ".join(sys.argv[1:]), commit=commit, dirty=dirty,
         config=f"experiments/configs.py::CONFIGS[{cfg.system!r}]", config_fingerprint=fingerprint(cfg),
         machine=f"{platform.machine()}, {os.cpu_count()} CPU cores, JAX {jax.__version__} on "
                 f"{jax.default_backend()} ({jax.device_count()} device(s))"), indent=1))

@@ -37,7 +37,7 @@ import jax
 import numpy as np
 
 from experiments import baselines, report
-from experiments.configs import PROTOCOLS, get_config
+from experiments.configs import PROTOCOLS, get_config, linear_beta
 from experiments.run import commit_label, model_dir, system_of, test_set
 from occam_jax import adapters, checkpoint
 from occam_jax.evaluate import compile_count, evaluate
@@ -82,6 +82,9 @@ SAFE_GRID = (
     ("improve 1 + chance 0.95, kappa 1", dict(improve_kappa=1.0, min_survival=0.95, survival_kappa=1.0), None),
     ("warm + trust 0.1", dict(trust_radius=0.1), True),
     ("warm + trust 0.2 + chance 0.8", dict(trust_radius=0.2, min_survival=0.8), True),
+    ("warm + improve 1", dict(improve_kappa=1.0), True),
+    ("warm + improve 1 + trust 0.2 + chance 0.8, kappa 1",
+     dict(improve_kappa=1.0, trust_radius=0.2, min_survival=0.8, survival_kappa=1.0), True),
 )
 
 
@@ -250,7 +253,7 @@ def main(argv=None) -> int:
         fpacoh = baselines.baselines(cfg, system)["fpacoh"]
         some = cfg.scaled(train_seeds=cfg.train_seeds[:args.train_seeds])
         adapters_for = lambda search: baselines.load_adapters(  # noqa: E731
-            some.scaled(search=search), root, system, model_dir, [fpacoh])["F-PACOH"][0]
+            some.scaled(search=search), root, system, model_dir, [fpacoh])[fpacoh.row][0]
     else:
         adapters_for = lambda search: [adapters.occam(m, search, first_gains=warm) for m in models]  # noqa: E731
     if args.safe or args.safe_test:
@@ -278,8 +281,7 @@ def main(argv=None) -> int:
     rows = []
     for b0, b1, *rest in schedules:
         w_s = rest[0] if rest else cfg.search.survival_weight
-        step = (b1 - b0) / max(cfg.n_trials - 1, 1)
-        search = dataclasses.replace(cfg.search, beta0=b0, beta_step=step, survival_weight=w_s)
+        search = dataclasses.replace(cfg.search, **linear_beta(b0, b1, cfg.n_trials), survival_weight=w_s)
         row = dict(beta0=b0, beta_last=b1, survival_weight=w_s)
         for name, (p, t) in sets.items():
             eps = [evaluate(system, a, p, t, seeds, cfg.n_trials, progress=False) for a in adapters_for(search)]

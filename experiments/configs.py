@@ -166,8 +166,11 @@ CONFIGS = {
         n_test=15,  # x the 8 test commands
         seeds=(0, 1, 2),
         n_trials=20,
-        # the race car's validated choice (a validation grid here would cost ~4 min per setting)
-        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0),
+        # the race car's validated schedule and survival weight.  Safe mode (docs/safety.md, chosen on
+        # validation robots): P(survive) - 1 std >= 0.8 and predicted better than the best behaviour
+        # walked without a fall at one posterior std, else that behaviour again
+        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0, min_survival=0.8,
+                            survival_kappa=1.0, improve_kappa=1.0),
         x_per_trial=3.0,
         x_label="time (s)",
         embed_param=0,  # payload

@@ -9,6 +9,10 @@ warm-up calls, median of ``repeats``):
 * ``car_steps_per_s``: simulated car steps (summed over cars) per second in the point run,
   and ``loop_steps_per_s``: n_cars x while-loop iterations per second (the work actually done
   under vmap, where every car steps until the slowest has finished).
+
+``python -m sims.racecar.bench chunk`` times instead one dataset chunk as the race car config
+generates it (25 tasks x 64 points through ``occam_jax.dataset.make_points``, i.e.
+``run_points``), and from it ``dataset_est_s`` for the 60 chunks of 1500 x 64.
 """
 from __future__ import annotations
 
@@ -83,7 +87,26 @@ def bench(n_cars: int = 1024, repeats: int = 3, bank_size: int = 256, seed: int 
     )
 
 
+def bench_chunk(n_tasks: int = 25, points_per_task: int = 64, repeats: int = 3, seed: int = 0, **options) -> dict:
+    """Compile and run times of one dataset chunk (the generator's program, one device)."""
+    from occam_jax.dataset import make_points, task_keys
+
+    system = make_system(**options)
+    system.task_bank()
+    keys = jnp.asarray(task_keys(seed, 0, n_tasks))
+    t0 = time.perf_counter()
+    f = jax.jit(make_points(system, points_per_task)).lower(keys).compile()
+    compile_s = time.perf_counter() - t0
+    chunk_s, out = _median_time(f, (keys,), repeats)
+    return dict(device=str(jax.devices()[0]), n_points=n_tasks * points_per_task, compile_s=compile_s,
+                chunk_s=chunk_s, valid=float(np.asarray(out["valid"]).mean()),
+                dataset_est_s=chunk_s * 1500 / n_tasks)
+
+
 if __name__ == "__main__":
-    n = int(sys.argv[1]) if len(sys.argv) > 1 else 1024
-    for key, val in bench(n).items():
+    if len(sys.argv) > 1 and sys.argv[1] == "chunk":
+        result = bench_chunk()
+    else:
+        result = bench(int(sys.argv[1]) if len(sys.argv) > 1 else 1024)
+    for key, val in result.items():
         print(f"{key}: {val:.4g}" if isinstance(val, float) else f"{key}: {val}")

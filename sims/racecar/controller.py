@@ -20,6 +20,7 @@ TARGET_WINDOW = 10  # a new target must have index in (prev, prev + 10)
 MIN_BRAKE_SPEED = 10.0
 BRAKING_RULES = ("curvature", "steer")
 CONE_VIEW = slice(trk.LOCATE_BACK, trk.LOCATE_BACK + 21)  # view columns of waypoints idx-1 .. idx+19
+CANDIDATES = TARGET_WINDOW - 1  # waypoints target+1 .. target+9
 
 
 def cone_target(ids, cols, px, py, fx, fy, target, tx, ty):
@@ -36,7 +37,13 @@ def cone_target(ids, cols, px, py, fx, fy, target, tx, ty):
     (px, py) hull origin; (fx, fy) unit heading; target () unbounded index with coordinates
     (tx, ty).  lat () is the target's lateral offset in the car frame (left > 0).
     """
-    ids, cols = ids[CONE_VIEW], cols[:, CONE_VIEW]
+    # Only ids in (target, target + TARGET_WINDOW) can be picked: test the CANDIDATES columns
+    # from target + 1 on (one small slice, a gather under vmap), with the start clamped into the
+    # CONE_VIEW columns.  A clamped start still covers every candidate inside CONE_VIEW, so the
+    # candidates are exactly those of the full CONE_VIEW test.
+    start = jnp.clip(target + 1 - ids[0], CONE_VIEW.start, CONE_VIEW.stop - CANDIDATES)
+    ids = ids[0] + start + jnp.arange(CANDIDATES, dtype=ids.dtype)
+    cols = jax.lax.dynamic_slice(cols[: trk.Y + 1], (0, start), (trk.Y + 1, CANDIDATES))
     dx, dy = cols[trk.X] - px, cols[trk.Y] - py
     along = (dx - fx) * fx + (dy - fy) * fy
     across = jnp.abs((dx - fx) * fy - (dy - fy) * fx)

@@ -164,16 +164,37 @@ def rest_state(cp: CarParams, ox, oy, angle) -> CarState:
     return CarState(jnp.asarray(ox, f32) + dx, jnp.asarray(oy, f32) + dy, z, z, angle, z, z4, z4, z)
 
 
-def hull_origin(cp: CarParams, st: CarState):
-    """(x, y) of the hull origin (the point the controller and the lateral error use)."""
-    dx, dy = _rotate(st.angle, cp.com_x, cp.com_y)
-    return st.x - dx, st.y - dy
+class Trig(NamedTuple):
+    """cos and sin of the hull angle (c, s) and of the front wheels' angle (cf, sf), all ()."""
+
+    c: jax.Array
+    s: jax.Array
+    cf: jax.Array
+    sf: jax.Array
 
 
-def wheel_world(cp: CarParams, st: CarState):
+def trig(st: CarState) -> Trig:
+    """The step's four trigonometric values, computed once (see ``materialize``)."""
+    return Trig(*materialize(jnp.cos(st.angle), jnp.sin(st.angle), jnp.cos(st.angle + st.steer),
+                             jnp.sin(st.angle + st.steer)))
+
+
+def hull_origin(cp: CarParams, st: CarState, tr: Trig | None = None):
+    """(x, y) of the hull origin (the point the controller and the lateral error use).
+    ``tr``: the state's ``trig`` if already computed (same numbers)."""
+    c, s = (jnp.cos(st.angle), jnp.sin(st.angle)) if tr is None else (tr.c, tr.s)
+    return st.x - (c * cp.com_x - s * cp.com_y), st.y - (s * cp.com_x + c * cp.com_y)
+
+
+def heading(tr: Trig):
+    """Unit heading (fx, fy) = (-sin, cos) from the state's ``trig`` (same numbers as ``forward``)."""
+    return -tr.s, tr.c
+
+
+def wheel_world(cp: CarParams, st: CarState, tr: Trig | None = None):
     """(x, y), each (4,): wheel centres in the world frame."""
-    dx, dy = _rotate(st.angle, cp.wx, cp.wy)
-    return st.x + dx, st.y + dy
+    c, s = (jnp.cos(st.angle), jnp.sin(st.angle)) if tr is None else (tr.c, tr.s)
+    return st.x + (c * cp.wx - s * cp.wy), st.y + (s * cp.wx + c * cp.wy)
 
 
 def speed(st: CarState) -> jax.Array:
@@ -187,23 +208,38 @@ def _sum4(x) -> jax.Array:
     return ((x[..., 0] + x[..., 1]) + x[..., 2]) + x[..., 3]
 
 
-def step(cp: CarParams, st: CarState, steer_cmd, gas_cmd, brake, on_road) -> tuple[CarState, StepInfo]:
+def materialize(*xs):
+    """The arrays ``xs`` (broadcast to one shape), computed once and stored.
+
+    XLA:CPU fuses an elementwise producer into every fusion that reads it, so a value read by
+    several fusions is recomputed in each.  The tyre forces were evaluated in five fusions per
+    batched step (the demand, vx, vy, the torque and the wheel spin), each with the
+    trigonometry behind them, and the four cos/sin of a step appeared 36 times in its HLO.
+    ``optimization_barrier`` does not help: the CPU compiler drops it before fusing.  A
+    reduction ends a fusion, so x + 0 summed over a stacked zero is stored once and read back;
+    it is exact, up to the sign of a zero."""
+    s = jnp.stack(jnp.broadcast_arrays(*xs))
+    return tuple(jnp.sum(jnp.stack([s, jnp.zeros_like(s)]), axis=0))
+
+
+def step(cp: CarParams, st: CarState, steer_cmd, gas_cmd, brake, on_road, tr: Trig | None = None
+         ) -> tuple[CarState, StepInfo]:
     """Advance one DT.
 
     steer_cmd () front-wheel target angle (clipped to +-0.4 by the joint); gas_cmd () in [0, 1],
     applied to the rear wheels with a rise of at most 0.1 per step; brake () >= 0 for all
-    wheels (>= 0.9 locks them); on_road (4,) bool per wheel (grass = 0.6 mu otherwise).
+    wheels (>= 0.9 locks them); on_road (4,) bool per wheel (grass = 0.6 mu otherwise);
+    ``tr`` the state's ``trig`` if already computed.
     """
     f32 = jnp.float32
     # control inputs -> actuator state (gas rises slowly, falls at once)
     g = jnp.clip(gas_cmd, 0.0, 1.0)
     gas = jnp.where(REAR > 0, st.gas + jnp.minimum(g - st.gas, GAS_RATE), 0.0).astype(f32)
 
-    c, s = jnp.cos(st.angle), jnp.sin(st.angle)
+    c, s, cf, sf = trig(st) if tr is None else tr
     rx, ry = c * cp.wx - s * cp.wy, s * cp.wx + c * cp.wy  # (4,) world offsets from COM
     vwx, vwy = st.vx - st.ang_vel * ry, st.vy + st.ang_vel * rx
     front = FRONT > 0
-    cf, sf = jnp.cos(st.angle + st.steer), jnp.sin(st.angle + st.steer)
     cpsi, spsi = jnp.where(front, cf, c), jnp.where(front, sf, s)
     # wheel frame: forward (-sin psi, cos psi), side (cos psi, sin psi)
     vf = -spsi * vwx + cpsi * vwy
@@ -218,12 +254,13 @@ def step(cp: CarParams, st: CarState, steer_cmd, gas_cmd, brake, on_road) -> tup
     mu_eff = cp.mu * jnp.where(on_road, 1.0, GRASS_FACTOR)
     f_f = (omega * cp.wheel_radius - vf) * cp.stiffness
     f_p = -vs * cp.stiffness
+    f_f, f_p = materialize(f_f, f_p)  # read by the demand, the vx, vy, torque and spin updates
     demand = jnp.sqrt(f_f**2 + f_p**2)
     scale = jnp.where(demand > mu_eff, mu_eff / jnp.maximum(demand, 1e-12), 1.0)
     f_f, f_p = f_f * scale, f_p * scale
-    omega = omega - DT * f_f * cp.wheel_radius / WHEEL_INERTIA
     fx = f_p * cpsi - f_f * spsi
     fy = f_p * spsi + f_f * cpsi
+    omega = omega - DT * f_f * cp.wheel_radius / WHEEL_INERTIA
 
     # rigid body, semi-implicit Euler with Box2D's per-step caps
     torque = _sum4(rx * fy - ry * fx)

@@ -158,19 +158,21 @@ class RaceCar(System):
         (sim, ctrl, log) with log a dict of () values."""
         target, tx, ty, lat_prev = ctrl
         car = sim.car
-        px, py = dyn.hull_origin(cp, car)
-        fx, fy = dyn.forward(car.angle)
+        tr = dyn.trig(car)  # cos/sin of the hull and front-wheel angles, shared by all below
+        px, py = dyn.hull_origin(cp, car, tr)
+        fx, fy = dyn.heading(tr)
         ids, cols = trk.view(task, sim.idx)
         idx, e, (nx, ny), curv = trk.locate(ids, cols, px, py)
-        wx, wy = dyn.wheel_world(cp, car)
+        wx, wy = dyn.wheel_world(cp, car, tr)
         on_road = jnp.abs(e + (wx - px) * nx + (wy - py) * ny) < trk.HALF_WIDTH
         target, tx, ty, lat = ctl.cone_target(ids, cols, px, py, fx, fy, target, tx, ty)
         speed = dyn.speed(car)
         steer, gas, brake = ctl.act(gains, lat, lat_prev, speed, curv, self.braking)
-        new_car, info = dyn.step(cp, car, steer, gas, brake, on_road)
+        new_car, info = dyn.step(cp, car, steer, gas, brake, on_road, tr)
         row = jnp.stack([speed, car.ang_vel, e, steer, gas, brake])
         h = sim.hist.shape[1]
-        hist = jax.lax.dynamic_update_slice(sim.hist, row[:, None], (0, jnp.mod(sim.steps, h)))
+        # a select, not dynamic_update_slice: under vmap that is a scatter plus a copy of the buffer
+        hist = jnp.where(jnp.arange(h) == jnp.mod(sim.steps, h), row[:, None], sim.hist)
         log = dict(speed=speed, yaw_rate=car.ang_vel, lateral_error=e, steer=steer, gas=gas, brake=brake,
                    skid=info.skid.any(), slip=info.slip.any(), on_road=on_road.all(), curv=curv,
                    target=target, idx=idx, lat=lat, x=px, y=py)

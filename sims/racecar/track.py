@@ -300,13 +300,15 @@ def locate(ids, cols, px, py):
     m = VIEW - 2
     wx, wy = cols[X], cols[Y]
     j = first_argmin((wx[1 : m + 1] - px) ** 2 + (wy[1 : m + 1] - py) ** 2)
-    sel = jnp.arange(m) == j
-    (ax, bx, cx), (ay, by, cy) = ([pick(w[k : k + m], sel) for k in range(3)] for w in (wx, wy))
+    # waypoints j, j+1, j+2 of the view (the nearest is j+1): one small slice (a gather under
+    # vmap) instead of masked sums over the whole view
+    near = jax.lax.dynamic_slice(cols, (0, j), (4, 3))
+    (ax, bx, cx), (ay, by, cy) = near[X], near[Y]
     d1, s1, n1x, n1y = _segment(ax, ay, bx, by, px, py)
     d2, s2, n2x, n2y = _segment(bx, by, cx, cy, px, py)
     first = d1 <= d2
     return (ids[1] + j, jnp.where(first, s1, s2), (jnp.where(first, n1x, n2x), jnp.where(first, n1y, n2y)),
-            pick(cols[CURV][1 : m + 1], sel))
+            near[CURV, 1])
 
 
 def locate_on(track: Track, px, py, idx):

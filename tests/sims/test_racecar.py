@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from sims import get_system
+from sims.racecar import controller as ctl
 from sims.racecar import dynamics as dyn
 from sims.racecar import track as trk
 
@@ -97,6 +98,70 @@ def test_bank_cached_and_sample_task_deterministic(system, bank):
     np.testing.assert_array_equal(a.table, b.table)
     assert int(a.seed) in range(8)
     np.testing.assert_array_equal(a.table, bank.table[int(a.seed)])
+
+
+def _locate_full_view(ids, cols, px, py):
+    """Reference ``locate``: the neighbours of the nearest waypoint picked by masked sums."""
+    m = trk.VIEW - 2
+    wx, wy = cols[trk.X], cols[trk.Y]
+    j = trk.first_argmin((wx[1 : m + 1] - px) ** 2 + (wy[1 : m + 1] - py) ** 2)
+    sel = jnp.arange(m) == j
+    (ax, bx, cx), (ay, by, cy) = ([trk.pick(w[k : k + m], sel) for k in range(3)] for w in (wx, wy))
+    d1, s1, _, _ = trk._segment(ax, ay, bx, by, px, py)
+    d2, s2, _, _ = trk._segment(bx, by, cx, cy, px, py)
+    return ids[1] + j, jnp.where(d1 <= d2, s1, s2), trk.pick(cols[trk.CURV][1 : m + 1], sel)
+
+
+def _cone_full_view(ids, cols, px, py, fx, fy, target, tx, ty):
+    """Reference ``cone_target``: every CONE_VIEW column is tested."""
+    ids, cols = ids[ctl.CONE_VIEW], cols[:, ctl.CONE_VIEW]
+    dx, dy = cols[trk.X] - px, cols[trk.Y] - py
+    along = (dx - fx) * fx + (dy - fy) * fy
+    across = jnp.abs((dx - fx) * fy - (dy - fy) * fx)
+    ok = (ids > target) & (ids < target + ctl.TARGET_WINDOW)
+    ok &= (along >= 0) & (along <= ctl.CONE_HEIGHT) & (across < along / ctl.CONE_HEIGHT * ctl.CONE_WIDTH)
+    d2 = jnp.where(ok, dx * dx + dy * dy, -1.0)
+    best = ok & (d2 == jnp.max(d2))
+    new = jnp.min(jnp.where(best, ids, jnp.iinfo(jnp.int32).max))
+    found = best.any()
+    sel = ids == new
+    return (jnp.where(found, new, target), jnp.where(found, trk.pick(cols[trk.X], sel), tx),
+            jnp.where(found, trk.pick(cols[trk.Y], sel), ty))
+
+
+def test_local_lookups_match_full_view_search(bank):
+    """``locate`` reads the nearest waypoint's neighbours with one slice and ``cone_target``
+    tests only the columns that can hold a new target; both pick what a search over the whole
+    view picks, for cars near and off the centreline and targets behind, near and far ahead
+    (eager, op by op, so both sides round alike)."""
+    k = jax.random.split(jax.random.PRNGKey(5), 6)
+    n_cases = 256
+    track = jax.tree.map(lambda a: a[jax.random.randint(k[0], (n_cases,), 0, 8)], bank)
+    idx = jax.random.randint(k[1], (n_cases,), 0, 400) % track.n
+    near = idx + jax.random.randint(k[2], (n_cases,), 0, 4)
+    wx, wy = jax.vmap(trk.waypoint)(track, near)
+    px, py = (w + jax.random.uniform(kk, (n_cases,), minval=-8.0, maxval=8.0) for w, kk in zip((wx, wy), k[3:5]))
+    angle = jax.random.uniform(k[5], (n_cases,), minval=-math.pi, maxval=math.pi)
+    fx, fy = dyn.forward(angle)
+    target = idx + jax.random.randint(jax.random.fold_in(k[0], 1), (n_cases,), -8, 16)
+    tx, ty = jax.vmap(trk.waypoint)(track, target)
+    ids, cols = jax.vmap(trk.view)(track, idx)
+    got = jax.vmap(trk.locate)(ids, cols, px, py)
+    ref = jax.vmap(_locate_full_view)(ids, cols, px, py)
+    for a, b in zip((got[0], got[1], got[3]), ref):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    got = jax.vmap(ctl.cone_target)(ids, cols, px, py, fx, fy, target, tx, ty)
+    ref = jax.vmap(_cone_full_view)(ids, cols, px, py, fx, fy, target, tx, ty)
+    for a, b in zip(got[:3], ref):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert 0.2 < float(np.mean(np.asarray(got[0]) != np.asarray(target))) < 1.0  # new targets found, and not always
+
+
+def test_materialize_is_exact():
+    x = jax.random.normal(jax.random.PRNGKey(0), (64, 4)) * jnp.logspace(-30, 30, 4)
+    a, b = jax.jit(dyn.materialize)(x, jnp.float32(2.5))
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(x))
+    np.testing.assert_array_equal(np.asarray(b), np.full((64, 4), 2.5, np.float32))
 
 
 # -- car physics -------------------------------------------------------------------------------

@@ -55,7 +55,7 @@ def mass_drop(cfg, root: Path, system, methods: dict, progress: bool = True,
             err = np.where(ok, ep.metrics[i, ..., 0], np.nan)  # (S, T)
             with np.errstate(all="ignore"):
                 ax.plot(t, np.nanmean(err, 0), marker="o", label=name)
-                reward = np.where(ok, ep.reward[i], 0.0)  # (S, T), crash = 0
+                reward = report.trial_rewards(ep)[i]  # (S, T), crash = 0
                 rows.append(dict(scenario=label, method=name,
                                  **{"mean pos. error, last 3 segments (m)": f"{np.nanmean(err[:, -3:]):.3f}",
                                     "reward, last 3 segments": f"{np.mean(reward[:, -3:]):.3f}",

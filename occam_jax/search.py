@@ -200,7 +200,11 @@ def _score(model, belief, task, latent, beta, gains_unit, hyper: SearchHyper, in
     ``inc`` (the incumbent's Phi (B, M), () bool active) or None: the improvement bound is the objective's predicted
     gain over the incumbent minus ``improve_kappa`` stds of that gain; +inf where the constraint is inactive.
     """
-    phi = model.phi_unit(gains_unit, task, latent)
+    return _score_phi(model, belief, beta, model.phi_unit(gains_unit, task, latent), hyper, inc)
+
+
+def _score_phi(model, belief, beta, phi, hyper: SearchHyper, inc=None):
+    """``_score`` of candidates whose basis Phi (N, B, M) is already computed."""
     c = objective_weights(model, hyper.survival_weight)
     mean, std = _moments(phi, belief, jnp.asarray(model.config.cost_weights))
     o_mean, o_std = _moments(phi, belief, c)
@@ -240,26 +244,14 @@ def _score_chunked(model, belief, task, latent, beta, gains_unit, hyper: SearchH
     return tuple(out)
 
 
-def incumbent(model, belief, task, latent, previous, known, hyper: SearchHyper):
-    """The improvement constraint's incumbent among ``previous`` (K, G) gains, ``known`` (K,) to have run
-    without a crash: (index (), Phi (B, M), active ()).  Active when the constraint is on and one is known.
-
-    The incumbent has the highest posterior mean of the search objective c . y.
+def incumbent(model, belief, phi_previous, known, hyper: SearchHyper):
+    """The improvement constraint's incumbent among the previous gains (basis ``phi_previous`` (K, B, M)),
+    ``known`` (K,) to have run without a crash: (index (), Phi (B, M), active ()).  Active when the
+    constraint is on and one is known.  The incumbent has the highest posterior mean of the objective c . y.
     """
-    on = (hyper.improve_kappa > -jnp.inf) & jnp.any(known)
-
-    def find(_):
-        phi = model.phi_unit(previous, task, latent)
-        m, _ = _moments(phi, belief, objective_weights(model, hyper.survival_weight))
-        i = jnp.argmax(jnp.where(known, m, -jnp.inf))
-        return i, phi[i]
-
-    def none(_):
-        shape = jax.eval_shape(model.phi_unit, previous[:1], task, latent)
-        return jnp.zeros((), jnp.int32), jnp.zeros(shape.shape[1:], shape.dtype)
-
-    i, phi_inc = jax.lax.cond(on, find, none, None)
-    return i, phi_inc, on
+    m, _ = _moments(phi_previous, belief, objective_weights(model, hyper.survival_weight))
+    i = jnp.argmax(jnp.where(known, m, -jnp.inf))
+    return i, phi_previous[i], (hyper.improve_kappa > -jnp.inf) & jnp.any(known)
 
 
 _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
@@ -429,15 +421,16 @@ def search(model: OccamModel, belief: Belief, task, latent, previous, previous_v
     uniform, local, local_valid = candidate_blocks(key, model.config.gain_dim, previous, previous_valid, cfg,
                                                    safe_anchors, safe_ok, hyper.trust_radius)
     blocks = [uniform, local]
+    phi_local = model.phi_unit(local, task, latent)  # the previous optima are its first K rows
     known, inc = None, None
     if previous_safe is not None:
         known_previous = previous_safe & previous_valid
         known = jnp.zeros(cfg.n_candidates, bool).at[cfg.n_samples:cfg.n_samples + cfg.n_previous].set(known_previous)
-        i_inc, phi_inc, active = incumbent(model, belief, task, latent, previous, known_previous, hyper)
+        i_inc, phi_inc, active = incumbent(model, belief, phi_local[:cfg.n_previous], known_previous, hyper)
         inc = (phi_inc, active)
     score, mean, std, p_low, p, imp = (jnp.concatenate(z) for z in zip(
         _score_chunked(model, belief, task, latent, beta, uniform, hyper, cfg.score_chunk, inc),
-        _score(model, belief, task, latent, beta, local, hyper, inc)))
+        _score_phi(model, belief, beta, phi_local, hyper, inc)))
     valid = jnp.concatenate([jnp.ones(cfg.n_samples, bool), local_valid])
     if cfg.refine_top_k > 0:
         _, top = jax.lax.top_k(jnp.where(valid, score, -jnp.inf), cfg.refine_top_k)

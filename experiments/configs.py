@@ -100,7 +100,7 @@ CONFIGS = {
     ),
     "racecar": ExperimentConfig(
         system="racecar",
-        chunk_tasks=25,
+        # chunks of the default 100 tasks (6,400 cars per call): 2x faster than 25 on a 2-core CPU, the same data
         hidden=(32, 32, 32),
         n_bases=5,
         encoder_hidden=(32, 32),

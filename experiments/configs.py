@@ -127,7 +127,6 @@ CONFIGS = {
         # crash with the nominal robot and gains; sims/quadrotor/NOTES.md).  The test ellipses
         # (0.15-0.2 Hz) lie well inside the narrowed range.
         system_options=(("task_max_freq", 0.35),),
-        chunk_tasks=25,
         hidden=(64, 64, 64),
         n_bases=15,
         encoder_hidden=(64, 64),

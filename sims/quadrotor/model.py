@@ -4,7 +4,10 @@ One free body, no geoms (so no contacts), five ``motor`` actuators: four rotor t
 along each hub site's z axis (ctrl = thrust in N; the site offset makes roll/pitch torque)
 and one yaw torque about the body z axis at the CoM (ctrl = N m).  The actuators act in the
 body frame and are re-evaluated at every RK4 stage.  Optional aerodynamic forces go in
-``xfrc_applied`` (world frame, held over one physics step).
+``xfrc_applied`` (world frame, held over one physics step).  The mass matrix is factorised by
+MJX's sparse (tree) routine in plain JAX ops (``jacobian="sparse"``): on a CPU the dense default
+makes a LAPACK Cholesky and two triangular solves per robot at every RK4 stage, about twice the
+cost of the whole step.
 """
 from __future__ import annotations
 
@@ -38,7 +41,7 @@ def mjcf(dt: float = 0.01, integrator: str = "RK4") -> str:
     return f"""
 <mujoco model="crazyflie">
   <compiler autolimits="true" inertiafromgeom="false"/>
-  <option timestep="{dt}" integrator="{integrator}" gravity="0 0 {-quad_params.GRAVITY}">
+  <option timestep="{dt}" integrator="{integrator}" jacobian="sparse" gravity="0 0 {-quad_params.GRAVITY}">
     <flag contact="disable" constraint="disable" eulerdamp="disable" spring="disable" damper="disable"
           frictionloss="disable" limit="disable" equality="disable" warmstart="disable"/>
   </option>

@@ -11,8 +11,8 @@ warm-up calls, median of ``repeats``):
   under vmap, where every car steps until the slowest has finished).
 
 ``python -m sims.racecar.bench chunk`` times instead one dataset chunk as the race car config
-generates it (25 tasks x 64 points through ``occam_jax.dataset.make_points``, i.e.
-``run_points``), and from it ``dataset_est_s`` for the 60 chunks of 1500 x 64.
+generates it (100 tasks x 64 points through ``occam_jax.dataset.make_points``, i.e.
+``run_points``), and from it ``dataset_est_s`` for the 15 chunks of 1500 x 64.
 """
 from __future__ import annotations
 
@@ -87,7 +87,7 @@ def bench(n_cars: int = 1024, repeats: int = 3, bank_size: int = 256, seed: int 
     )
 
 
-def bench_chunk(n_tasks: int = 25, points_per_task: int = 64, repeats: int = 3, seed: int = 0, **options) -> dict:
+def bench_chunk(n_tasks: int = 100, points_per_task: int = 64, repeats: int = 3, seed: int = 0, **options) -> dict:
     """Compile and run times of one dataset chunk (the generator's program, one device)."""
     from occam_jax.dataset import make_points, task_keys
 

@@ -38,7 +38,9 @@ from sims import get_system
 # "racecar_tasks" = tasks of the race-car dataset actually generated (the 1500-task time is
 # extrapolated from them on CPU)
 SIZES = {
-    "cpu": dict(dataset_tasks=1500, robots=1024, sim_robots=dict(racecar=1024, quadrotor=1024, quadruped=64),
+    # the quadrotor at the dataset's batch on a CPU (100 tasks x 64 points per call), so that its
+    # dataset estimate is that of `make dataset`
+    "cpu": dict(dataset_tasks=1500, robots=1024, sim_robots=dict(racecar=1024, quadrotor=6400, quadruped=64),
                 racecar_tasks=100),
     "gpu": dict(dataset_tasks=1500, robots=8192, sim_robots=dict(racecar=8192, quadrotor=8192, quadruped=8192),
                 racecar_tasks=1500),
@@ -47,7 +49,7 @@ SIZES["tpu"] = SIZES["gpu"]
 
 TARGETS = {"branin.phase2_epoch_s": 2.0, "hartmann.phase2_epoch_s": 2.0, "branin.adapt_gains_10000_ms": 5.0,
            "hartmann.adapt_gains_10000_ms": 5.0, "branin.adapt_1024x2048_s": 0.5, "hartmann.adapt_1024x2048_s": 0.5,
-           "racecar.dataset_1500x64_s": 120.0}
+           "racecar.dataset_1500x64_s": 120.0, "quadrotor.dataset_estimate_minutes": 10.0}
 
 
 def sizes() -> dict:

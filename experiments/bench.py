@@ -49,7 +49,8 @@ SIZES["tpu"] = SIZES["gpu"]
 
 TARGETS = {"branin.phase2_epoch_s": 2.0, "hartmann.phase2_epoch_s": 2.0, "branin.adapt_gains_10000_ms": 5.0,
            "hartmann.adapt_gains_10000_ms": 5.0, "branin.adapt_1024x2048_s": 0.5, "hartmann.adapt_1024x2048_s": 0.5,
-           "racecar.dataset_1500x64_s": 120.0, "quadrotor.dataset_estimate_minutes": 10.0}
+           "racecar.dataset_1500x64_s": 120.0, "quadrotor.dataset_estimate_minutes": 10.0,
+           "branin.seed_ratio.ratio": 2.5, "racecar.seed_ratio.ratio": 2.5}
 
 
 def sizes() -> dict:
@@ -225,6 +226,10 @@ BENCHES = [
     ("branin.seed_ratio", lambda a: _lazy("experiments.bench_train", "seed_ratio")("branin")),
     ("racecar.seed_ratio", lambda a: _lazy("experiments.bench_train", "seed_ratio")("racecar")),
 ]
+# entries whose own keys do not name their system: their results are filed under the entry's name
+PREFIXED = ("evaluate.compiles", "branin.seed_ratio", "racecar.seed_ratio")
+
+
 
 
 def _lazy(module: str, name: str):
@@ -259,7 +264,8 @@ def main(argv=None) -> int:
     for name, fn in chosen:
         t0 = time.perf_counter()
         try:
-            res.update(fn(args))
+            out = fn(args)
+            res.update({f"{name}.{k}": v for k, v in out.items()} if name in PREFIXED else out)
         except Exception as err:  # report and go on with the other entries
             errors[name] = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
             traceback.print_exc()
@@ -270,7 +276,8 @@ def main(argv=None) -> int:
     for k, v in res.items():
         tgt = TARGETS.get(k)
         mark = "" if tgt is None else (f"< {tgt}  {'ok' if v < tgt else 'MISSED'}")
-        print(f"{k:48s} {v if isinstance(v, str) else f'{v:14.4g}':>14s}  {mark}")
+        shown = f"{v:14.4g}" if isinstance(v, (int, float)) else str(v)
+        print(f"{k:48s} {shown:>14s}  {mark}")
     for name, msg in errors.items():
         print(f"{name:48s} {'FAILED':>14s}  {msg}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

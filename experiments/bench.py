@@ -240,8 +240,11 @@ def _lazy(module: str, name: str):
 
 
 def machine() -> dict:
+    from experiments.run import commit_label
+
     devs = jax.devices()
-    return dict(machine=f"{platform.machine()} cores={os.cpu_count()}", backend=jax.default_backend(),
+    return dict(machine=f"{platform.machine()} cores={os.cpu_count()}", commit=commit_label(),
+                backend=jax.default_backend(),
                 devices=[str(d) for d in devs], device_kind=devs[0].device_kind, device_count=len(devs),
                 process_count=jax.process_count(), jax=jax.__version__, sizes=sizes())
 

@@ -2,6 +2,8 @@
 
 Each system's section names the command, the commit and the config that made its tables
 (``results/<system>/provenance.json``, written by the eval stage) and the machine it ran on.
+Each ``results/bench*.json`` (``make bench``; e.g. ``bench.json`` from a CPU, another name from a
+GPU machine) adds a section with its targets, the device and the commit.
 
     python -m experiments.results_doc [--results results] [--out docs/results.md]
 """
@@ -39,6 +41,26 @@ def section(folder: Path) -> str:
     return "\n".join(lines)
 
 
+def bench_section(path: Path) -> str:
+    """The targets of one ``make bench`` JSON file as a table, with the machine, devices and commit."""
+    bench = json.loads(path.read_text())
+    info, res, targets = bench["info"], bench["results"], bench.get("targets", {})
+    lines = [f"## Benchmarks: {path.name}", "",
+             f"Made by `python -m experiments.bench` (`make bench`) at commit `{info.get('commit', '?')}` on "
+             f"{info['machine']}, backend {info['backend']} ({info['device_kind']} x {info['device_count']}), JAX "
+             f"{info['jax']}; load average {res.get('load_average_at_start', '?')} at the start, "
+             f"{res.get('load_average_at_end', '?')} at the end. Lower is better for every measure.", "",
+             "| measure | value | target | met |", "|---|---|---|---|"]
+    for name, target in targets.items():
+        if name in res:
+            value = res[name]
+            lines.append(f"| `{name}` | {value:.4g} | {target:g} | {'yes' if value < target else '**no**'} |")
+    failed = bench.get("errors", {})
+    if failed:
+        lines += ["", "Entries that failed: " + "; ".join(f"`{k}` ({v})" for k, v in failed.items()) + "."]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.results_doc", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -56,7 +78,8 @@ def main(argv=None) -> int:
     if args.note:
         head += [args.note, ""]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text("\n".join(head + [section(f) for f in folders]) + "\n")
+    benches = [bench_section(p) for p in sorted(root.glob("bench*.json"))]
+    Path(args.out).write_text("\n".join(head + [section(f) for f in folders] + benches) + "\n")
     print(f"[report] {len(folders)} system(s) -> {args.out}")
     return 0
 

@@ -50,7 +50,8 @@ def bench_section(path: Path) -> str:
              f"{info['machine']}, backend {info['backend']} ({info['device_kind']} x {info['device_count']}), JAX "
              f"{info['jax']}; load average {res.get('load_average_at_start', '?')} at the start, "
              f"{res.get('load_average_at_end', '?')} at the end. Lower is better for every measure; the times exclude "
-             f"compilation (the JSON file holds the compile times and every other figure).", "",
+             f"compilation (`make bench` also writes the compile times and every other "
+             f"figure to its JSON file).", "",
              "| measure | value | target | met |", "|---|---|---|---|"]
     for name, target in targets.items():
         if name in res:

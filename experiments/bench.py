@@ -230,8 +230,6 @@ BENCHES = [
 PREFIXED = ("evaluate.compiles", "branin.seed_ratio", "racecar.seed_ratio")
 
 
-
-
 def _lazy(module: str, name: str):
     """``module.name``, imported when its entry runs (so ``--only`` skips its imports)."""
     import importlib

@@ -100,7 +100,8 @@ CONFIGS = {
     ),
     "racecar": ExperimentConfig(
         system="racecar",
-        # chunks of the default 100 tasks (6,400 cars per call): 2x faster than 25 on a 2-core CPU, the same data
+        # chunks of the default 100 tasks (6,400 cars per call): the 1500-task dataset in 85 s instead of
+        # 117 s with 25 on a 2-core CPU, bit for bit the same data
         hidden=(32, 32, 32),
         n_bases=5,
         encoder_hidden=(32, 32),

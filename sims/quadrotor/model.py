@@ -6,8 +6,8 @@ and one yaw torque about the body z axis at the CoM (ctrl = N m).  The actuators
 body frame and are re-evaluated at every RK4 stage.  Optional aerodynamic forces go in
 ``xfrc_applied`` (world frame, held over one physics step).  The mass matrix is factorised by
 MJX's sparse (tree) routine in plain JAX ops (``jacobian="sparse"``): on a CPU the dense default
-makes a LAPACK Cholesky and two triangular solves per robot at every RK4 stage, about twice the
-cost of the whole step.
+makes a LAPACK Cholesky and two triangular solves per robot at every RK4 stage, which made the
+step about twice as slow.
 """
 from __future__ import annotations
 

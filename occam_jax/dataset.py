@@ -14,7 +14,10 @@ rows, ``shard_map``), padded to one size so it compiles once.  In a multi-proces
 (``occam_jax.distributed``) process 0 decides which chunks are missing, every process computes
 its rows, **process 0 gathers** the chunk and writes it; the others wait at a barrier.  A
 chunk is written atomically as ``chunks/chunk_XXXXXX.npz``, so an interrupted run resumes where
-it stopped; the chunks are merged into ``dataset.npz`` at the end.
+it stopped; the chunks are merged into ``dataset.npz`` at the end.  ``chunks/meta.json`` records
+the chunk size, and a resumed run keeps the size its folder was started with (whatever
+``chunk_tasks`` it is given), so chunks of two sizes are never mixed; the merge checks that every
+chunk holds exactly its tasks.
 
 Fingerprint: a hash of what made the dataset (the point recipe version, the system's name and
 all its options, N, B and the seed), recorded in ``dataset.json`` and ``chunks/meta.json``.
@@ -174,8 +177,24 @@ def _make_task_generator(system: System, points_per_task: int):
     return jax.jit(jax.shard_map(local, mesh=batch_mesh(), in_specs=spec_, out_specs=spec_, check_vma=False))
 
 
-def _plan(out_dir: Path, fp: str, meta: dict, starts: list[int]) -> dict:
-    """Process 0's look at the folder: {"done"} / {"error": msg} / {"todo": missing chunk starts}."""
+def _chunk_size_found(chunk_dir: Path, n_tasks: int) -> int | None:
+    """The chunk size of a folder whose meta.json predates the record: the task count of its first
+    chunk (or of the gap between its first two); None without a readable chunk."""
+    starts = sorted(int(p.stem.split("_")[1]) for p in chunk_dir.glob("chunk_[0-9]*.npz") if ".tmp" not in p.name)
+    if len(starts) >= 2 and starts[0] == 0:
+        return starts[1]
+    for start in starts:
+        path = chunk_dir / f"chunk_{start:06d}.npz"
+        if _readable(path):
+            with np.load(path) as f:
+                k = int(f["params"].shape[0])
+            return k if start + k < n_tasks else None  # the last chunk may be short: no size to read
+    return None
+
+
+def _plan(out_dir: Path, fp: str, meta: dict, n_tasks: int, chunk_tasks: int) -> dict:
+    """Process 0's look at the folder: {"done"} / {"error": msg} / {"todo": missing chunk starts,
+    "chunk_tasks": the folder's chunk size}."""
     final = out_dir / "dataset.npz"
     chunk_dir = out_dir / "chunks"
     meta_file = chunk_dir / "meta.json"
@@ -193,8 +212,11 @@ def _plan(out_dir: Path, fp: str, meta: dict, starts: list[int]) -> dict:
         return dict(error=f"{final} has no dataset.json and no chunks to heal it from; rerun with --fresh")
     chunk_dir.mkdir(parents=True, exist_ok=True)
     if chunk_meta is None:
-        meta_file.write_text(json.dumps(meta))
-    return dict(todo=[s for s in starts if not _readable(chunk_dir / f"chunk_{s:06d}.npz")])
+        meta_file.write_text(json.dumps(dict(meta, chunk_tasks=chunk_tasks)))
+    else:
+        chunk_tasks = chunk_meta.get("chunk_tasks") or _chunk_size_found(chunk_dir, n_tasks) or chunk_tasks
+    starts = range(0, n_tasks, chunk_tasks)
+    return dict(todo=[s for s in starts if not _readable(chunk_dir / f"chunk_{s:06d}.npz")], chunk_tasks=chunk_tasks)
 
 
 def _describe(meta: dict) -> str:
@@ -216,10 +238,9 @@ def generate(system: System, out_dir, n_tasks: int, points_per_task: int, seed: 
     final = out_dir / "dataset.npz"
     fp = make_fingerprint(system, n_tasks, points_per_task, seed)
     meta = dict(spec(system, n_tasks, points_per_task, seed), fingerprint=fp)
-    starts = list(range(0, n_tasks, chunk_tasks))
     if distributed.is_main():
         out_dir.mkdir(parents=True, exist_ok=True)
-        plan = _plan(out_dir, fp, meta, starts)
+        plan = _plan(out_dir, fp, meta, n_tasks, chunk_tasks)
     else:
         plan = None
     plan = distributed.broadcast(plan)
@@ -227,6 +248,8 @@ def generate(system: System, out_dir, n_tasks: int, points_per_task: int, seed: 
         raise StaleOutputError(plan["error"])
     if plan.get("done"):
         return final
+    chunk_tasks = int(plan["chunk_tasks"])
+    starts = list(range(0, n_tasks, chunk_tasks))
 
     chunk_dir = out_dir / "chunks"
     gen = make_task_generator(system, points_per_task)
@@ -244,6 +267,11 @@ def generate(system: System, out_dir, n_tasks: int, points_per_task: int, seed: 
     bar.close()
     if distributed.is_main():
         parts = [dict(np.load(chunk_dir / f"chunk_{s:06d}.npz")) for s in starts]
+        for start, part in zip(starts, parts):
+            want = min(start + chunk_tasks, n_tasks) - start
+            if part["params"].shape[0] != want:
+                raise StaleOutputError(f"{chunk_dir / f'chunk_{start:06d}.npz'} holds {part['params'].shape[0]} "
+                                       f"tasks where {want} belong; rerun with --fresh to regenerate the dataset")
         merged = {k: np.concatenate([p[k] for p in parts]) for k in FIELDS}
         tmp = out_dir / "dataset.tmp.npz"
         np.savez(tmp, **merged)

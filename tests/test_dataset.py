@@ -53,6 +53,40 @@ def test_interrupted_generation_resumes_identically(tmp_path):
         np.testing.assert_array_equal(da[k], db[k])
 
 
+@pytest.mark.parametrize("recorded", [True, False])  # False: a chunks/meta.json written before the size was recorded
+def test_a_resumed_run_keeps_the_chunk_size_its_folder_was_started_with(tmp_path, recorded):
+    system = get_system("hartmann")
+    ref = dataset.load(dataset.generate(system, tmp_path / "ref", 12, 4, seed=3, chunk_tasks=12, progress=False),
+                       system)
+    d = tmp_path / "d"
+    dataset.generate(system, d, 12, 4, seed=3, chunk_tasks=4, progress=False)
+    (d / "dataset.npz").unlink()  # interrupted before the last chunk and the merge
+    (d / "dataset.json").unlink()
+    (d / "chunks" / "chunk_000008.npz").unlink()
+    if not recorded:
+        meta = json.loads((d / "chunks" / "meta.json").read_text())
+        del meta["chunk_tasks"]
+        (d / "chunks" / "meta.json").write_text(json.dumps(meta))
+    # resumed with another chunk size (a changed config): chunks 0 and 4 (4 tasks each) must not pass for chunks
+    # of 8 tasks; the run finishes in the folder's size
+    out = dataset.load(dataset.generate(system, d, 12, 4, seed=3, chunk_tasks=8, progress=False), system)
+    for k in dataset.FIELDS:
+        np.testing.assert_array_equal(out[k], ref[k], err_msg=k)
+
+
+def test_a_chunk_with_the_wrong_tasks_is_refused_at_the_merge(tmp_path):
+    system = get_system("branin")
+    d = tmp_path / "d"
+    dataset.generate(system, d, 8, 4, seed=0, chunk_tasks=4, progress=False)
+    (d / "dataset.npz").unlink()
+    (d / "dataset.json").unlink()
+    chunk = d / "chunks" / "chunk_000004.npz"
+    short = {k: v[:2] for k, v in np.load(chunk).items()}
+    np.savez(chunk, **short)
+    with pytest.raises(dataset.StaleOutputError, match="chunk_000004.npz holds 2 tasks where 4 belong"):
+        dataset.generate(system, d, 8, 4, seed=0, chunk_tasks=4, progress=False)
+
+
 def test_complete_npz_without_its_json_is_healed_from_the_chunks(tmp_path):
     system = get_system("branin")
     d = tmp_path / "d"

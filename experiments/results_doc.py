@@ -48,10 +48,8 @@ def bench_section(path: Path) -> str:
     lines = [f"## Benchmarks: {path.name}", "",
              f"Made by `python -m experiments.bench` (`make bench`) at commit `{info.get('commit', '?')}` on "
              f"{info['machine']}, backend {info['backend']} ({info['device_kind']} x {info['device_count']}), JAX "
-             f"{info['jax']}; load average {res.get('load_average_at_start', '?')} at the start, "
-             f"{res.get('load_average_at_end', '?')} at the end. Lower is better for every measure; the times exclude "
-             f"compilation (`make bench` also writes the compile times and every other "
-             f"figure to its JSON file).", "",
+             f"{info['jax']}. Lower is better for every measure; the times exclude compilation (`make bench` also "
+             f"writes the compile times and every other figure to its JSON file).", "",
              "| measure | value | target | met |", "|---|---|---|---|"]
     for name, target in targets.items():
         if name in res:

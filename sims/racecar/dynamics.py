@@ -144,9 +144,8 @@ class StepInfo(NamedTuple):
     mu_eff: jax.Array
 
 
-def _rotate(angle, bx, by):
-    """Body-frame vector(s) -> world frame, as (x, y)."""
-    c, s = jnp.cos(angle), jnp.sin(angle)
+def _rotate(c, s, bx, by):
+    """Body-frame vector(s) -> world frame, as (x, y), for a body at the angle with cos ``c``, sin ``s``."""
     return c * bx - s * by, s * bx + c * by
 
 
@@ -159,7 +158,7 @@ def rest_state(cp: CarParams, ox, oy, angle) -> CarState:
     """Car at rest with its hull origin at (ox, oy) and hull angle ``angle``."""
     f32 = jnp.float32
     angle = jnp.asarray(angle, f32)
-    dx, dy = _rotate(angle, cp.com_x, cp.com_y)
+    dx, dy = _rotate(jnp.cos(angle), jnp.sin(angle), cp.com_x, cp.com_y)
     z, z4 = jnp.zeros((), f32), jnp.zeros(4, f32)
     return CarState(jnp.asarray(ox, f32) + dx, jnp.asarray(oy, f32) + dy, z, z, angle, z, z4, z4, z)
 
@@ -183,7 +182,8 @@ def hull_origin(cp: CarParams, st: CarState, tr: Trig | None = None):
     """(x, y) of the hull origin (the point the controller and the lateral error use).
     ``tr``: the state's ``trig`` if already computed (same numbers)."""
     c, s = (jnp.cos(st.angle), jnp.sin(st.angle)) if tr is None else (tr.c, tr.s)
-    return st.x - (c * cp.com_x - s * cp.com_y), st.y - (s * cp.com_x + c * cp.com_y)
+    dx, dy = _rotate(c, s, cp.com_x, cp.com_y)
+    return st.x - dx, st.y - dy
 
 
 def heading(tr: Trig):
@@ -194,7 +194,8 @@ def heading(tr: Trig):
 def wheel_world(cp: CarParams, st: CarState, tr: Trig | None = None):
     """(x, y), each (4,): wheel centres in the world frame."""
     c, s = (jnp.cos(st.angle), jnp.sin(st.angle)) if tr is None else (tr.c, tr.s)
-    return st.x + (c * cp.wx - s * cp.wy), st.y + (s * cp.wx + c * cp.wy)
+    dx, dy = _rotate(c, s, cp.wx, cp.wy)
+    return st.x + dx, st.y + dy
 
 
 def speed(st: CarState) -> jax.Array:
@@ -237,7 +238,7 @@ def step(cp: CarParams, st: CarState, steer_cmd, gas_cmd, brake, on_road, tr: Tr
     gas = jnp.where(REAR > 0, st.gas + jnp.minimum(g - st.gas, GAS_RATE), 0.0).astype(f32)
 
     c, s, cf, sf = trig(st) if tr is None else tr
-    rx, ry = c * cp.wx - s * cp.wy, s * cp.wx + c * cp.wy  # (4,) world offsets from COM
+    rx, ry = _rotate(c, s, cp.wx, cp.wy)  # (4,) world offsets from COM
     vwx, vwy = st.vx - st.ang_vel * ry, st.vy + st.ang_vel * rx
     front = FRONT > 0
     cpsi, spsi = jnp.where(front, cf, c), jnp.where(front, sf, s)

@@ -204,8 +204,20 @@ PAPER_ROW_BETA = {"branin": (("OCCAM (NLL loss)", 2.0, -0.5), ("F-PACOH", 2.0, 0
                   "hartmann": (("OCCAM (NLL loss)", 0.5, -0.5), ("F-PACOH", 2.0, 0.0))}
 
 
+# system options of the paper's protocol: the race car with the original code's braking and crash
+# rules (steering-magnitude braking; a segment crashes only when it times out far from its target)
+PAPER_SYSTEM_OPTIONS = {"racecar": (("braking", "steer"), ("crash_rule", "final"))}
+
+
+def with_system_options(cfg: ExperimentConfig, options) -> ExperimentConfig:
+    """``cfg`` with the (name, value) pairs ``options`` set over its system options."""
+    return cfg.scaled(system_options=tuple({**dict(cfg.system_options), **dict(options)}.items()))
+
+
 def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
-    """``cfg`` under the paper's protocol (beta schedule: ``PAPER_BETA`` over the new trial count)."""
+    """``cfg`` under the paper's protocol (beta schedule: ``PAPER_BETA`` over the new trial count;
+    system options: ``PAPER_SYSTEM_OPTIONS``)."""
+    cfg = with_system_options(cfg, PAPER_SYSTEM_OPTIONS.get(cfg.system, ()))
     if cfg.system in PAPER_TRIALS:
         n, s = PAPER_TRIALS[cfg.system], cfg.search
         beta0, beta_last = PAPER_BETA.get(cfg.system, (s.beta0, s.beta0 + s.beta_step * (cfg.n_trials - 1)))

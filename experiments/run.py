@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from experiments import baselines, extras, report
-from experiments.configs import PAPER_ROWS, PROTOCOLS, ExperimentConfig, get_config
+from experiments.configs import PAPER_ROWS, PROTOCOLS, ExperimentConfig, get_config, with_system_options
 from occam_jax import adapters, checkpoint, dataset, distributed
 from occam_jax.baselines.lkgp import lk_gp
 from occam_jax.evaluate import Episode, evaluate
@@ -366,6 +366,19 @@ STAGES = {
 MULTI_PROCESS_STAGES = ("dataset", "train", "train-nll", "eval", "all")
 
 
+def system_option(text: str) -> tuple:
+    """``NAME=VALUE`` as (name, value), the value read as an int, a float or else a string."""
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    for kind in (int, float):
+        try:
+            return name, kind(value)
+        except ValueError:
+            pass
+    return name, value
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -384,6 +397,8 @@ def parser() -> argparse.ArgumentParser:
         p.add_argument("--protocol", default="default", choices=PROTOCOLS,
                        help="'paper': the paper's trial counts, search candidates, test sets and seed counts "
                             "(results go to <results>/<system>_paper/)")
+        p.add_argument("--system-option", action="append", default=[], metavar="NAME=VALUE", type=system_option,
+                       help="set a system option over the config's (repeatable), e.g. braking=curvature")
         distributed.add_arguments(p)
         if stage in ("eval", "all", "paper"):
             p.add_argument("--only", default=None, help="comma-separated method names to evaluate (default: all)")
@@ -414,6 +429,12 @@ def main(argv=None) -> int:
             cfg = cfg.scaled(train_seeds=tuple(range(args.seeds)))
         if getattr(args, "test_set", None):
             cfg = cfg.scaled(test_set=args.test_set)
+        if args.system_option:
+            cfg = with_system_options(cfg, args.system_option)
+            try:
+                system_of(cfg)  # unknown or invalid options fail here, before any work
+            except TypeError as err:
+                raise ValueError(f"--system-option: {err}") from err
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -77,6 +77,16 @@ def test_cli_errors_are_clear(tmp_path, capsys):
     assert "dataset not found" in err and str(tmp_path) in err
     assert run.main(["dataset", "--system", "branin", "--n-tasks", "5", "--results", str(tmp_path)]) == 2
     assert "--n-tasks" in capsys.readouterr().err
+    assert run.main(["dataset", "--system", "racecar", "--system-option", "crash_rule=never",
+                     "--results", str(tmp_path)]) == 2
+    assert "crash_rule" in capsys.readouterr().err
+    assert run.main(["dataset", "--system", "branin", "--system-option", "wings=2", "--results", str(tmp_path)]) == 2
+    assert "--system-option" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        run.main(["dataset", "--system", "racecar", "--system-option", "braking"])
+    assert exit_.value.code == 2 and "NAME=VALUE" in capsys.readouterr().err
+    assert run.system_option("crash_distance=7.5") == ("crash_distance", 7.5)
+    assert run.system_option("bank_size=8") == ("bank_size", 8)
     p = subprocess.run([sys.executable, "-m", "experiments.run", "--help"], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 0 and "train-baselines" in p.stdout  # the real entry point, once
 
@@ -106,5 +116,9 @@ def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
         assert paper.search_for("Reptile") == paper.search
     robot = get_config("racecar", protocol="paper")
     assert robot.test_set == "in_distribution" and len(robot.train_seeds) >= 3
+    # the car under the original code's braking and crash rules; the default keeps the project's
+    car, default_car = run.system_of(robot), run.system_of(get_config("racecar"))
+    assert (car.braking, car.crash_rule) == ("steer", "final")
+    assert (default_car.braking, default_car.crash_rule) == ("curvature", "any_step")
     with pytest.raises(ValueError, match="protocol"):
         get_config("branin", protocol="nope")

@@ -26,6 +26,11 @@ NOMINAL_PARAMS = (0.02, 4.0e4, 400.0)
 HISTORY_NAMES = ("speed", "yaw_rate", "lateral_error", "steer", "gas", "brake")
 TASK_DS = 3
 TEST_TRACK_SEEDS = (10001, 10002, 10003, 10004, 10005, 10006)
+# "any_step": a segment crashes at the first step with |centreline error| >= crash_distance, or when
+# it is not finished within max_steps.  "final" (the original code): the car drives on wherever it
+# is, and the segment crashes only when it is not finished within max_steps and the controller's
+# last lateral target offset is >= crash_distance.
+CRASH_RULES = ("any_step", "final")
 
 
 class SimState(NamedTuple):
@@ -72,7 +77,8 @@ class RaceCar(System):
     Options: ``braking`` "curvature" (supp rule, default) or "steer" (original code);
     ``bank_start``/``bank_size`` the seeds of the training-track bank (seeds start .. start+size-1);
     ``segment_length`` waypoints per interval; ``max_steps`` step cap per interval;
-    ``crash_distance`` |lateral error| that counts as a crash; ``slip_metric`` "skid"
+    ``crash_distance`` |lateral error| that counts as a crash; ``crash_rule`` "any_step" (default)
+    or "final" (original code; ``CRASH_RULES``); ``slip_metric`` "skid"
     (|F| > 2 mu_eff on any wheel, as the original) or "slip" (|F| > mu_eff, saturated).
     """
 
@@ -95,11 +101,14 @@ class RaceCar(System):
     segment_length: int = 75
     max_steps: int = 1500
     crash_distance: float = 15.0
+    crash_rule: str = "any_step"
     slip_metric: str = "skid"
 
     def __post_init__(self):
         if self.braking not in ctl.BRAKING_RULES:
             raise ValueError(f"braking must be one of {ctl.BRAKING_RULES}, got {self.braking!r}")
+        if self.crash_rule not in CRASH_RULES:
+            raise ValueError(f"crash_rule must be one of {CRASH_RULES}, got {self.crash_rule!r}")
         if self.slip_metric not in ("skid", "slip"):
             raise ValueError(f"slip_metric must be 'skid' or 'slip', got {self.slip_metric!r}")
         if self.segment_length % TASK_DS or self.task_dim != self.segment_length // TASK_DS:
@@ -196,9 +205,11 @@ class RaceCar(System):
         at (<= max_steps steps).  The cone target starts 5 waypoints ahead and is carried along.
 
         metrics (4,) = [mean |lateral error to the centreline|, fraction of steps with any
-        wheel skidding, mean speed, survived (1.0, or 0.0 after a crash)]; crashed = |lateral error| >= crash_distance at some step
-        or the segment not finished within max_steps.  A crashed segment's metrics mix what was
-        driven with the worst case for the uncovered fraction of the segment.
+        wheel skidding, mean speed, survived (1.0, or 0.0 after a crash)]; crashed by ``crash_rule``:
+        |lateral error| >= crash_distance at some step or the segment not finished within max_steps
+        ("any_step"), or not finished and its last lateral target offset >= crash_distance ("final").
+        A crashed segment's metrics mix what was driven with the worst case for the uncovered
+        fraction of the segment.
         """
         del key
         gains = jnp.asarray(gains, jnp.float32)
@@ -220,7 +231,8 @@ class RaceCar(System):
         sim, ctrl, log = self._step(cp, gains, task, c.sim, c.ctrl)
         flag = log["skid"] if self.slip_metric == "skid" else log["slip"]
         new = (jnp.abs(log["lateral_error"]), flag.astype(jnp.float32), log["speed"])
-        hit = c.hit | (jnp.abs(log["lateral_error"]) >= self.crash_distance)
+        # under the "final" rule the car drives on off the road; the crash is decided at the end
+        hit = c.hit | ((jnp.abs(log["lateral_error"]) >= self.crash_distance) & (self.crash_rule == "any_step"))
         return SegmentCarry(sim, ctrl, c.k + 1, tuple(a + b for a, b in zip(c.sums, new)), hit, c.start)
 
     def segment_end(self, cp, task: trk.Track, c: SegmentCarry) -> Segment:
@@ -234,7 +246,10 @@ class RaceCar(System):
         # speed 0), so a crash never looks like a good short segment to the model.
         progress = jnp.clip((sim.idx - start) / self.segment_length, 0.0, 1.0).astype(jnp.float32)
         worst = jnp.asarray([self.crash_distance, 1.0, 0.0], jnp.float32)
-        crashed = c.hit | ~finished
+        if self.crash_rule == "final":
+            crashed = ~finished & (jnp.abs(c.ctrl[3]) >= self.crash_distance)
+        else:
+            crashed = c.hit | ~finished
         metrics = jnp.where(crashed, progress * driven + (1.0 - progress) * worst, driven)
         ctx = Context(history=_history(sim), task=self.task_features(task, sim.idx))
         return self.make_segment(metrics, ctx, sim, crashed)

@@ -307,6 +307,40 @@ def test_crash_is_flagged_with_finite_metrics(system, bank):
     assert float(s.metrics[0]) >= (1 - progress) * system.crash_distance - 1e-4
 
 
+def test_crash_rules_stop_and_flag_segments_as_the_step_log_says(system, bank):
+    """Against the step log of the same controller (``rollout``, which ignores the segment end):
+    "any_step" stops at the first step 15 off the centreline; "final" drives on to max_steps and
+    flags a crash only when the controller's last target offset is >= crash_distance; with the
+    nominal gains both rules give the same finished segment."""
+    final = get_system("racecar", bank_size=8, crash_rule="final", crash_distance=5.0)
+    theta = jnp.asarray(TRAIN_CARS[0])
+    reckless = jnp.array([0.5, 0.01, 1.0, 0.02, 200.0, 1.0])
+
+    def segment(sys):
+        return jax.jit(lambda g, task: sys.run_segment(theta, g, task, sys.init_state(theta, task)))
+
+    any_step, final_rule = segment(system), segment(final)
+    log_of = jax.jit(lambda g, task: system.rollout(theta, g, task, system.init_state(theta, task),
+                                                    system.max_steps)[1])
+    for i in (0, 2):
+        task = trk.take(bank, i)
+        log = jax.tree.map(np.asarray, log_of(reckless, task))
+        off = np.flatnonzero(np.abs(log["lateral_error"]) >= system.crash_distance)
+        assert off.size and np.all(log["idx"] < system.segment_length)  # leaves the road, never finishes
+        a, f = any_step(reckless, task), final_rule(reckless, task)
+        assert bool(a.crashed) and abs(int(a.state.steps) - (off[0] + 1)) <= 2
+        assert int(f.state.steps) == system.max_steps
+        last = abs(float(log["lat"][-1]))
+        assert abs(last - final.crash_distance) > 1.0  # far from the threshold: round-off cannot flip it
+        assert bool(f.crashed) == (last >= final.crash_distance)
+        nominal = jnp.asarray(system.nominal_gains)
+        a, f = any_step(nominal, task), final_rule(nominal, task)
+        assert not bool(a.crashed) and not bool(f.crashed) and int(a.state.steps) == int(f.state.steps)
+        np.testing.assert_array_equal(np.asarray(a.metrics), np.asarray(f.metrics))
+    with pytest.raises(ValueError, match="crash_rule"):
+        get_system("racecar", crash_rule="sometimes")
+
+
 def test_history_is_the_real_last_steps(system, bank):
     theta = jnp.asarray(TRAIN_CARS[0])
     gains = jnp.asarray(system.nominal_gains)

@@ -209,6 +209,11 @@ PAPER_ROW_BETA = {"branin": (("OCCAM (NLL loss)", 2.0, -0.5), ("F-PACOH", 2.0, 0
 PAPER_SYSTEM_OPTIONS = {"racecar": (("braking", "steer"), ("crash_rule", "final"))}
 
 
+# minutes per stage of `python -m experiments.run paper --system <name>` from scratch, measured on the
+# project's 2-core CPU (docs/results.md, "make paper: time per stage"); `paper` prints them as its estimate
+PAPER_MINUTES: dict[str, dict[str, float]] = {}
+
+
 def with_system_options(cfg: ExperimentConfig, options) -> ExperimentConfig:
     """``cfg`` with the (name, value) pairs ``options`` set over its system options."""
     return cfg.scaled(system_options=tuple({**dict(cfg.system_options), **dict(options)}.items()))

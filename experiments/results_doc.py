@@ -38,6 +38,20 @@ def section(folder: Path) -> str:
         md = folder / f"{name}.md"
         if md.exists():
             lines += [md.read_text().strip(), ""]
+    if (folder / "timings.json").exists():
+        lines += [timings_table(json.loads((folder / "timings.json").read_text())), ""]
+    return "\n".join(lines)
+
+
+def timings_table(runs: list) -> str:
+    """Minutes per stage of every recorded run of a multi-stage command (``timings.json``)."""
+    stages = list(dict.fromkeys(k for r in runs for k in r["stages"]))
+    lines = ["### Time per stage (minutes; a resumed run skips finished work)", "",
+             "| run | command | commit | " + " | ".join(stages) + " | total |",
+             "|---|---|---|" + "---|" * (len(stages) + 1)]
+    for i, r in enumerate(runs, 1):
+        cells = [f"{r['stages'][k] / 60:.1f}" if k in r["stages"] else "-" for k in stages]
+        lines.append(f"| {i} | {r['command']} | `{r['commit']}` | " + " | ".join(cells) + f" | {r['total_s'] / 60:.1f} |")
     return "\n".join(lines)
 
 

@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from experiments import baselines, extras, report
-from experiments.configs import PAPER_ROWS, PROTOCOLS, ExperimentConfig, get_config, with_system_options
+from experiments.configs import PAPER_MINUTES, PAPER_ROWS, PROTOCOLS, ExperimentConfig, get_config, with_system_options
 from occam_jax import adapters, checkpoint, dataset, distributed
 from occam_jax.baselines.lkgp import lk_gp
 from occam_jax.evaluate import Episode, evaluate
@@ -462,6 +462,9 @@ def main(argv=None) -> int:
     only = args.only.split(",") if getattr(args, "only", None) else None
     if args.stage == "paper" and only is None:
         only = list(PAPER_ROWS.get(args.system, ())) or None
+    if args.stage == "paper" and distributed.is_main():
+        print(paper_estimate(args.system))
+    elapsed = {}
     try:
         for stage in stages:
             t0 = time.time()
@@ -475,14 +478,35 @@ def main(argv=None) -> int:
                 baselines.stage_train_baselines(cfg, root, system_of(cfg), model_dir)
             else:
                 stage_eval(cfg, root, progress, only=only)
+            elapsed[stage] = round(time.time() - t0, 1)
             if len(stages) > 1:
-                print(f"[{stage}] stage done in {time.time() - t0:.0f} s")
+                print(f"[{stage}] stage done in {elapsed[stage]:.0f} s")
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         print(f"hint: results folder {root}; `python -m experiments.run all --system {args.system} --results "
               f"{args.results}` makes every stage, `--fresh` starts it anew", file=sys.stderr)
         return 2
+    if len(stages) > 1 and distributed.is_main():
+        record_timings(root, args.stage, elapsed)
     return 0
+
+
+def record_timings(root: Path, command: str, elapsed: dict) -> None:
+    """Append this run's seconds per stage to ``root/timings.json`` (a resumed run's stages that
+    found their outputs take seconds; every run is kept, in order)."""
+    path = root / "timings.json"
+    runs = json.loads(path.read_text()) if path.exists() else []
+    runs.append(dict(command=command, commit=commit_label(), stages=elapsed, total_s=round(sum(elapsed.values()), 1)))
+    path.write_text(json.dumps(runs, indent=1))
+
+
+def paper_estimate(system: str) -> str:
+    """One line: the minutes each stage of ``paper`` took for ``system`` on the project's 2-core CPU."""
+    minutes = PAPER_MINUTES.get(system)
+    if not minutes:
+        return f"[paper] {system}: no measured stage times to estimate from"
+    parts = ", ".join(f"{k} {v:g}" for k, v in minutes.items())
+    return f"[paper] {system}: about {sum(minutes.values()):.0f} min on a 2-core CPU ({parts} min)"
 
 
 if __name__ == "__main__":

@@ -34,6 +34,9 @@ def test_pipeline_writes_dataset_checkpoint_tables_and_plots(smoke_results):
         row = next(line for line in table.splitlines() if line.startswith(f"| {method} |"))
         assert row.split("|")[3].strip() != "-"  # the spread between the two training seeds
     assert (r / "best_per_trial.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (timing,) = __import__("json").loads((r / "timings.json").read_text())  # one run, its stage times
+    assert list(timing["stages"]) == ["dataset", "train", "eval"] and min(timing["stages"].values()) > 0
+    assert np.isclose(timing["total_s"], sum(timing["stages"].values()), atol=0.2)
 
 
 def test_evaluation_values_are_the_true_function_at_the_chosen_gains(smoke_results):

@@ -16,3 +16,12 @@ def test_bench_section_marks_each_target(tmp_path):
             if line.startswith("| `")}
     assert rows == {"`a.s`": "yes", "`b.s`": "**no**", "`c.s`": "**no**"}  # equal to the target is not below it
     assert "NVIDIA H100 x 1" in text and "abc1234" in text and "`sims` (ValueError: x)" in text
+
+
+def test_timings_table_gives_each_run_its_minutes_per_stage():
+    runs = [dict(command="paper", commit="abc", stages={"dataset": 120.0, "train": 60.0}, total_s=180.0),
+            dict(command="paper", commit="def", stages={"dataset": 3.0, "eval": 600.0}, total_s=603.0)]
+    rows = [line.split("|")[1:-1] for line in results_doc.timings_table(runs).splitlines() if line.startswith("| ")]
+    head, first, second = ([c.strip() for c in r] for r in rows)
+    assert head[3:] == ["dataset", "train", "eval", "total"]
+    assert first[3:] == ["2.0", "1.0", "-", "3.0"] and second[3:] == ["0.1", "-", "10.0", "10.1"]

@@ -10,6 +10,7 @@ GPU machine) adds a section with its targets, the device and the commit.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 from pathlib import Path
 
@@ -25,6 +26,51 @@ sets on the robots)."""
 
 TABLES = ("table", "search", "loss_comparison", "mass_drop", "friction_sweep", "drifting_grip", "sensitivity",
           "sensitivity_model_nll", "sensitivity_f_pacoh")
+
+
+# supp. Table 11 (in-distribution robots): (average final reward, crash %) per method and robot
+PAPER_TABLE11 = {
+    "Nominal": {"racecar": ("0.50 ± 0", 0), "quadrotor": ("1.15 ± 0.13", 47.9), "quadruped": ("0.66 ± 0.9", 14.7)},
+    "LK-GP": {"racecar": ("0.49 ± 0.08", 0), "quadrotor": ("1.79 ± 0.38", 37.7), "quadruped": ("0.74 ± 0.08", 8.3)},
+    "Reptile": {"racecar": ("0.42 ± 0.13", 2.7), "quadrotor": ("1.19 ± 0.37", 33.8), "quadruped": ("0.72 ± 0.1", 9.4)},
+    "L1-adaptive": {"quadrotor": ("1.37 ± 0.55", 57.5)},
+    "OCCAM (context-only)": {"racecar": ("0.47 ± 0.06", 2), "quadrotor": ("1.94 ± 0.26", 32.5),
+                             "quadruped": ("0.76 ± 0.07", 5.6)},
+    "OCCAM": {"racecar": ("0.44 ± 0.19", 4), "quadrotor": ("1.82 ± 0.40", 37.5), "quadruped": ("0.74 ± 0.09", 8.7)},
+}
+ROBOTS = ("racecar", "quadrotor", "quadruped")
+
+
+def table11_section(root: Path) -> str:
+    """supp. Table 11 beside ours: for each robot with a ``<robot>_paper/table.csv``, each of the paper's
+    rows (ours: final reward mean ± std over runs, its spread between training seeds, crash %), then
+    the other rows of our table (the paper search without the safe mode, the NLL loss, no-meta)."""
+    tables = {}
+    for robot in ROBOTS:
+        path = root / f"{robot}_paper" / "table.csv"
+        if path.exists():
+            with open(path, newline="") as f:
+                tables[robot] = {r["method"]: r for r in csv.DictReader(f)}
+    if not tables:
+        return ""
+    reward, crash = "final reward (last 5, crash = 0)", "crash %"
+    head = "| method | " + " | ".join(f"{r}: ours (between training seeds) | {r}: crash % | {r}: paper, crash %"
+                                      for r in tables) + " |"
+    lines = ["## Table 11 (in-distribution robots) beside the paper", "",
+             "Assembled by `make report` from the `<robot>_paper/table.csv` files below (each section names its "
+             "command and commit). Our rewards use each system's fixed normaliser and the paper's its own "
+             "scalers, so rewards compare only within a column; crash rates compare directly.", "",
+             head, "|---|" + "---|" * (3 * len(tables))]
+    ours_only = [m for t in tables.values() for m in t if m not in PAPER_TABLE11]
+    for method in list(PAPER_TABLE11) + list(dict.fromkeys(ours_only)):
+        cells = []
+        for robot, table in tables.items():
+            row, paper = table.get(method), PAPER_TABLE11.get(method, {}).get(robot)
+            cells += [f"{row[reward]} ({row['between training seeds']})" if row else "-", row[crash] if row else "-",
+                      f"{paper[0]}, {paper[1]:g} %" if paper else "-"]
+        if any(c != "-" for c in cells):
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def section(folder: Path) -> str:
@@ -93,7 +139,8 @@ def main(argv=None) -> int:
         head += [args.note, ""]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     benches = [bench_section(p) for p in sorted(root.glob("bench*.json"))]
-    Path(args.out).write_text("\n".join(head + [section(f) for f in folders] + benches) + "\n")
+    table11 = [t for t in (table11_section(root),) if t]
+    Path(args.out).write_text("\n".join(head + table11 + [section(f) for f in folders] + benches) + "\n")
     print(f"[report] {len(folders)} system(s) -> {args.out}")
     return 0
 

@@ -25,3 +25,20 @@ def test_timings_table_gives_each_run_its_minutes_per_stage():
     head, first, second = ([c.strip() for c in r] for r in rows)
     assert head[3:] == ["dataset", "train", "eval", "total"]
     assert first[3:] == ["2.0", "1.0", "-", "3.0"] and second[3:] == ["0.1", "-", "10.0", "10.1"]
+
+
+def test_table11_puts_the_papers_row_beside_ours_for_each_robot_found(tmp_path):
+    head = "method,\"final reward (last 5, crash = 0)\",between training seeds,crash %\n"
+    for robot, rows in (("racecar", "OCCAM,1.0 ± 0.5,1.0 ± 0.1,7.0\nNominal,0.8 ± 0.4,-,6.0\n"),
+                        ("quadrotor", "L1-adaptive,1.4 ± 0.6,-,50.0\nOCCAM (paper),0.9 ± 0.3,0.9 ± 0.2,20.0\n")):
+        (tmp_path / f"{robot}_paper").mkdir()
+        (tmp_path / f"{robot}_paper" / "table.csv").write_text(head + rows)
+    text = results_doc.table11_section(tmp_path)
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in text.splitlines() if line.startswith("| ") and not line.startswith("| method")}
+    assert "quadruped" not in text  # no folder, no columns
+    assert rows["OCCAM"] == ["1.0 ± 0.5 (1.0 ± 0.1)", "7.0", "0.44 ± 0.19, 4 %", "-", "-", "1.82 ± 0.40, 37.5 %"]
+    assert rows["L1-adaptive"] == ["-", "-", "-", "1.4 ± 0.6 (-)", "50.0", "1.37 ± 0.55, 57.5 %"]
+    assert rows["OCCAM (paper)"][:3] == ["-", "-", "-"] and rows["OCCAM (paper)"][5] == "-"
+    assert rows["LK-GP"][2] == "0.49 ± 0.08, 0 %"  # a paper row that we did not run still shows the paper's
+    assert results_doc.table11_section(tmp_path / "nothing") == ""

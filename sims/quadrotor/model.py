@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import functools
 
-import jax
 import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
@@ -21,6 +20,7 @@ from mujoco import mjx
 from occam_jax.system import named
 
 from . import params as quad_params
+from ..constants import cached_constant
 from ..geometry import quat_to_rot
 from .rigid_body import Body
 
@@ -66,17 +66,15 @@ def mj_model(dt: float = 0.01) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(mjcf(dt))
 
 
-@functools.lru_cache(maxsize=None)
+@cached_constant
 def mjx_model(dt: float = 0.01):
     """Cached ``mjx.Model`` (JAX implementation, forced so that CPU never picks another)."""
-    with jax.ensure_compile_time_eval():  # may be first called inside a trace
-        return mjx.put_model(mj_model(dt), impl="jax")
+    return mjx.put_model(mj_model(dt), impl="jax")
 
 
-@functools.lru_cache(maxsize=None)
+@cached_constant
 def mjx_data(dt: float = 0.01):
-    with jax.ensure_compile_time_eval():
-        return mjx.make_data(mjx_model(dt), impl="jax")
+    return mjx.make_data(mjx_model(dt), impl="jax")
 
 
 def robot_model(theta, dt: float = 0.01):

@@ -26,6 +26,7 @@ import numpy as np
 from mujoco import mjx
 
 from occam_jax.system import named
+from sims.constants import cached_constant
 
 # --------------------------------------------------------------------------- dimensions
 LEG_NAMES = ("FR", "FL", "RR", "RL")
@@ -151,17 +152,15 @@ def foot_geoms(dt: float = 0.005, iterations: int = 1, ls_iterations: int = 5) -
     return tuple(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{n}_foot") for n in LEG_NAMES)
 
 
-@functools.lru_cache(maxsize=None)
+@cached_constant
 def mjx_model(dt: float = 0.005, iterations: int = 1, ls_iterations: int = 5):
     """Cached ``mjx.Model`` (pure-JAX implementation forced)."""
-    with jax.ensure_compile_time_eval():  # may be first called inside a trace
-        return mjx.put_model(mj_model(dt, iterations, ls_iterations), impl="jax")
+    return mjx.put_model(mj_model(dt, iterations, ls_iterations), impl="jax")
 
 
-@functools.lru_cache(maxsize=None)
+@cached_constant
 def mjx_data(dt: float = 0.005, iterations: int = 1, ls_iterations: int = 5):
-    with jax.ensure_compile_time_eval():
-        return mjx.make_data(mjx_model(dt, iterations, ls_iterations), impl="jax")
+    return mjx.make_data(mjx_model(dt, iterations, ls_iterations), impl="jax")
 
 
 class QuadrupedParams(NamedTuple):

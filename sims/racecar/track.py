@@ -12,13 +12,14 @@ axis that ``jax.vmap`` can map over.
 """
 from __future__ import annotations
 
-import functools
 import math
 from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from sims.constants import cached_constant
 
 SCALE = 6.0
 TRACK_RAD = 900.0 / SCALE  # 150
@@ -230,14 +231,11 @@ def make_track(seed: int) -> Track:
     return jax.tree.map(lambda a: jnp.asarray(a[0]), make_tracks([seed]))
 
 
-@functools.lru_cache(maxsize=8)
+@cached_constant
 def track_bank(start: int, count: int) -> Track:
-    """Cached bank of the tracks with seeds start .. start+count-1, as jax arrays (N, ...).
-
-    Built as concrete arrays even when first asked for inside a trace (so the cache never
-    holds a tracer of one jitted function)."""
-    with jax.ensure_compile_time_eval():
-        return jax.tree.map(jnp.asarray, make_tracks(range(start, start + count)))
+    """Cached bank of the tracks with seeds start .. start+count-1, as jax arrays (N, ...),
+    concrete even when first asked for inside a trace (``cached_constant``)."""
+    return jax.tree.map(jnp.asarray, make_tracks(range(start, start + count)))
 
 
 def take(bank: Track, i) -> Track:

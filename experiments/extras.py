@@ -21,7 +21,8 @@ from occam_jax.evaluate import evaluate
 
 
 def run(name: str, cfg, root: Path, system, methods: dict, progress: bool = True) -> None:
-    """``methods``: name -> (adapter, the system it runs on)."""
+    """``methods``: name -> (adapters, one per training seed (one for fixed-gain methods), the system
+    they run on).  The mass drop runs every training seed's OCCAM; the race car extras the first."""
     if name not in EXTRAS:
         raise ValueError(f"unknown extra experiment {name!r}; known: {sorted(EXTRAS)}")
     EXTRAS[name](cfg, root, system, methods, progress)
@@ -29,8 +30,9 @@ def run(name: str, cfg, root: Path, system, methods: dict, progress: bool = True
 
 def mass_drop(cfg, root: Path, system, methods: dict, progress: bool = True,
               n_trials: int = 10, added: float = 0.005) -> None:
-    """Two scenarios (the 5 g from the start; added half-way) as two points of one sweep evaluation
-    per method, the second with a parameter schedule."""
+    """Two scenarios (the 5 g from the start; added half-way) as two points of one sweep evaluation,
+    the second with a parameter schedule: Nominal and L1 once, OCCAM once per training seed (the
+    table gives their mean and each seed's position error)."""
     task = jax.tree.map(lambda x: np.asarray(x)[:1], system.test_tasks())
     base = sweep.parse_base(None, system).astype(np.float32)
     heavy = base.copy()
@@ -40,26 +42,32 @@ def mass_drop(cfg, root: Path, system, methods: dict, progress: bool = True,
     starts = np.stack([heavy, base])
     schedules = np.stack([np.repeat(heavy[None], n_trials, 0),
                           np.concatenate([np.repeat(base[None], half, 0), np.repeat(heavy[None], n_trials - half, 0)])])
-    names = ("Nominal", "L1-adaptive", "OCCAM")
-    eps = {name: sweep.evaluate_points(sweep.MethodSpec(*methods[name]), starts, task, list(cfg.seeds[:3]),
-                                       n_trials, schedules=schedules, progress=progress, desc=f"mass drop: {name}")[0]
-           for name in names}
+
+    def run_one(adapter, method_system, name):
+        spec = sweep.MethodSpec(adapter, method_system)
+        return sweep.evaluate_points(spec, starts, task, list(cfg.seeds[:3]), n_trials, schedules=schedules,
+                                     progress=progress, desc=f"mass drop: {name}")[0]
+
+    runs = {}
+    for name in ("Nominal", "L1-adaptive", "OCCAM"):
+        adapters, method_system = methods[name]
+        runs[name] = [run_one(a, method_system, name) for a in (adapters if name == "OCCAM" else adapters[:1])]
     plt = report._plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
     rows = []
     t = cfg.x_per_trial * np.arange(1, n_trials + 1)
     for i, (ax, label) in enumerate(zip(axes, labels)):
-        for name in names:
-            ep = eps[name]
-            ok = ep.alive[i] & ~ep.crashed[i]
-            err = np.where(ok, ep.metrics[i, ..., 0], np.nan)  # (S, T)
+        for name, eps in runs.items():
+            errs = [np.where(ep.alive[i] & ~ep.crashed[i], ep.metrics[i, ..., 0], np.nan) for ep in eps]  # (S, T) each
             with np.errstate(all="ignore"):
-                ax.plot(t, np.nanmean(err, 0), marker="o", label=name)
-                reward = report.trial_rewards(ep)[i]  # (S, T), crash = 0
-                rows.append(dict(scenario=label, method=name,
-                                 **{"mean pos. error, last 3 segments (m)": f"{np.nanmean(err[:, -3:]):.3f}",
-                                    "reward, last 3 segments": f"{np.mean(reward[:, -3:]):.3f}",
-                                    "crash %": f"{100 * ep.crashed[i].any(-1).mean():.0f}"}))
+                ax.plot(t, np.nanmean(np.concatenate(errs), 0), marker="o", label=name)
+                last = [np.nanmean(e[:, -3:]) for e in errs]
+                rewards = [np.mean(report.trial_rewards(ep)[i][:, -3:]) for ep in eps]  # crash = 0
+            rows.append(dict(scenario=label, method=name,
+                             **{"mean pos. error, last 3 segments (m)": f"{np.mean(last):.3f}",
+                                "per training seed (m)": " / ".join(f"{v:.3f}" for v in last) if len(eps) > 1 else "-",
+                                "reward, last 3 segments": f"{np.mean(rewards):.3f}",
+                                "crash %": f"{100 * np.mean([ep.crashed[i].any(-1).mean() for ep in eps]):.0f}"}))
         if label.endswith("half-way"):
             ax.axvline(cfg.x_per_trial * half, color="k", ls="--", lw=0.8)
         ax.set_title(label)
@@ -85,7 +93,7 @@ def friction_sweep(cfg, root: Path, system, methods: dict, progress: bool = True
     full sweep output also goes to ``sweeps/friction_sweep/``."""
     axis = sweep.Axis("friction_limit", (system.params.names.index("friction_limit"),), SWEPT_FRICTION)
     res = sweep.run_sweep(system, [axis], sweep.parse_base(None, system), _car_tracks(system, 3), [0, 1, 2], list(cfg.seeds),
-                          cfg.n_trials, {"OCCAM": sweep.MethodSpec(*methods["OCCAM"])}, cfg.last_k,
+                          cfg.n_trials, {"OCCAM": sweep.MethodSpec(methods["OCCAM"][0][0], methods["OCCAM"][1])}, cfg.last_k,
                           progress=progress)
     sweep.write_reports(res, root / "sweeps" / "friction_sweep")
     sweep.plot_gains(res, 0, root / "friction_sweep.png",
@@ -111,7 +119,7 @@ def drifting_grip(cfg, root: Path, system, methods: dict, progress: bool = True,
     fig, ax = plt.subplots(figsize=(7, 4))
     rows = []
     for name in ("OCCAM", "OCCAM (context-only)", "Nominal"):
-        adapter, method_system = methods[name]
+        (adapter, *_), method_system = methods[name]
         ep = evaluate(method_system, adapter, start[None].astype(np.float32), tasks, list(cfg.seeds),
                       n_trials, progress=progress, desc=f"drifting grip: {name}",
                       param_schedules=schedule[None].astype(np.float32))

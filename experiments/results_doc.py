@@ -3,7 +3,8 @@
 Each system's section names the command, the commit and the config that made its tables
 (``results/<system>/provenance.json``, written by the eval stage) and the machine it ran on.
 Each ``results/bench*.json`` (``make bench``; e.g. ``bench.json`` from a CPU, another name from a
-GPU machine) adds a section with its targets, the device and the commit.
+GPU machine) adds a section with its targets, the device and the commit; ``results/notes.md``, when
+present, is placed after the introduction (commentary on the tables, such as the reasons for misses).
 
     python -m experiments.results_doc [--results results] [--out docs/results.md]
 """
@@ -137,6 +138,8 @@ def main(argv=None) -> int:
             "command, commit and config that made it; rerun them to reproduce.", "", READING, ""]
     if args.note:
         head += [args.note, ""]
+    if (root / "notes.md").exists():  # commentary kept with the results (misses and their reasons)
+        head += [(root / "notes.md").read_text().strip(), ""]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     benches = [bench_section(p) for p in sorted(root.glob("bench*.json"))]
     table11 = [t for t in (table11_section(root),) if t]

@@ -257,7 +257,7 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
     if system.is_robot:
         write_robot_reports(cfg, root, system, results, params, title)
         for extra in cfg.extras if not only else ():
-            extras.run(extra, cfg, root, system, {k: (v.adapters[0], v.system) for k, v in all_methods.items()},
+            extras.run(extra, cfg, root, system, {k: (v.adapters, v.system) for k, v in all_methods.items()},
                        progress)
     else:
         write_reports(cfg, root, system, results, title)

@@ -125,3 +125,12 @@ def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
     assert (default_car.braking, default_car.crash_rule) == ("curvature", "any_step")
     with pytest.raises(ValueError, match="protocol"):
         get_config("branin", protocol="nope")
+
+
+def test_paper_prints_an_estimate_for_every_system_of_make_paper():
+    from experiments.configs import PAPER_MINUTES
+
+    for name in ("branin", "hartmann", "racecar", "quadrotor", "quadruped"):  # the Makefile's PAPER_SYSTEMS
+        line = run.paper_estimate(name)
+        assert f"about {sum(PAPER_MINUTES[name].values()):.0f} min" in line and "eval" in line
+    assert "no measured" in run.paper_estimate("rocket")

@@ -217,7 +217,7 @@ PAPER_MINUTES: dict[str, dict[str, float]] = {
     "branin": {"dataset": 0.1, "train": 1.5, "train-nll": 1.9, "train-baselines": 6.9, "eval": 9.7},
     "hartmann": {"dataset": 0.1, "train": 3.8, "train-nll": 3.5, "train-baselines": 11.5, "eval": 6.1},
     "racecar": {"dataset": 3.2, "train": 3.0, "train-nll": 4.4, "train-baselines": 11.6, "eval": 14.7},
-    "quadrotor": {"dataset": 12.8, "train": 6.8, "train-nll": 9.1, "train-baselines": 15.6, "eval": 10.0},
+    "quadrotor": {"dataset": 12.8, "train": 6.8, "train-nll": 9.1, "train-baselines": 15.6, "eval": 11.4},
     "quadruped": {"dataset": 17.8, "train": 1.4, "train-nll": 1.5, "train-baselines": 3.9, "eval": 90.0},
 }
 

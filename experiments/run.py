@@ -495,7 +495,10 @@ def record_timings(root: Path, command: str, elapsed: dict) -> None:
     """Append this run's seconds per stage to ``root/timings.json`` (a resumed run's stages that
     found their outputs take seconds; every run is kept, in order)."""
     path = root / "timings.json"
-    runs = json.loads(path.read_text()) if path.exists() else []
+    try:
+        runs = json.loads(path.read_text()) if path.exists() else []
+    except json.JSONDecodeError:  # a damaged record: keep this run's times rather than fail after the work
+        runs = []
     runs.append(dict(command=command, commit=commit_label(), stages=elapsed, total_s=round(sum(elapsed.values()), 1)))
     path.write_text(json.dumps(runs, indent=1))
 

@@ -37,8 +37,8 @@ import jax
 import numpy as np
 
 from experiments import baselines, report
-from experiments.configs import PROTOCOLS, get_config, linear_beta
-from experiments.run import commit_label, model_dir, system_of, test_set
+from experiments.configs import PROTOCOLS, get_config, linear_beta, with_system_options
+from experiments.run import commit_label, model_dir, system_of, system_option, test_set
 from occam_jax import adapters, checkpoint
 from occam_jax.evaluate import compile_count, evaluate
 
@@ -229,8 +229,8 @@ def main(argv=None) -> int:
     ap.add_argument("--settings", default=None, help="';'-separated labels of SAFE_GRID to run (default: all)")
     ap.add_argument("--n-val", type=int, default=64, help="validation vehicles drawn (robots)")
     ap.add_argument("--folder", default=None, help="results sub-folder (default: the system name)")
-    ap.add_argument("--system-option", action="append", default=[],
-                    help="KEY=VALUE system option on top of the config's (e.g. backend=analytic)")
+    ap.add_argument("--system-option", action="append", default=[], metavar="NAME=VALUE", type=system_option,
+                    help="set a system option over the config's (repeatable), e.g. backend=analytic")
     args = ap.parse_args(argv)
     cfg = get_config(args.system, protocol=args.protocol)
     if not 1 <= args.train_seeds <= len(cfg.train_seeds):
@@ -238,11 +238,7 @@ def main(argv=None) -> int:
     if args.warm_start:
         cfg = cfg.scaled(warm_start=True)
     if args.system_option:
-        opts = dict(cfg.system_options)
-        for item in args.system_option:
-            k, v = item.split("=", 1)
-            opts[k] = type(opts[k])(v) if k in opts else v
-        cfg = cfg.scaled(system_options=tuple(opts.items()))
+        cfg = with_system_options(cfg, args.system_option)
     folder = args.system if args.protocol == "default" else f"{args.system}_{args.protocol}"
     root = Path(args.results) / (args.folder or folder)
     system = system_of(cfg)

@@ -50,6 +50,10 @@ class ExperimentConfig:
     fpacoh: tuple = ()
     # (row, beta0, beta_last): a table row whose search runs its own linear beta schedule over n_trials
     row_beta: tuple = ()
+    # phase-2 loss of the model that the OCCAM rows (OCCAM, its search variants, context-only) run:
+    # "mse" (the paper's, `train` -> models/seed_k/model) or "nll" (`train-nll` -> model_nll); the other
+    # loss's model, when trained, is the row `loss_variant_row()`
+    occam_loss: str = "mse"
 
     def model_sizes(self) -> dict:
         return dict(hidden=self.hidden, n_bases=self.n_bases, encoder_hidden=self.encoder_hidden,
@@ -64,6 +68,24 @@ class ExperimentConfig:
             if name == row:
                 return dataclasses.replace(self.search, **linear_beta(beta0, beta_last, self.n_trials))
         return self.search
+
+    def occam_model(self) -> str:
+        """The model folder name of the OCCAM rows."""
+        return model_kind(self.occam_loss)
+
+    def loss_variant(self) -> str:
+        """The phase-2 loss that is not OCCAM's: its model is the row ``loss_variant_row()``."""
+        return "nll" if self.occam_loss == "mse" else "mse"
+
+    def loss_variant_row(self) -> str:
+        return f"OCCAM ({self.loss_variant().upper()} loss)"
+
+
+def model_kind(phase2_loss: str) -> str:
+    """The model folder name of a training with ``phase2_loss``: ``model`` (MSE) or ``model_nll``."""
+    if phase2_loss not in ("mse", "nll"):
+        raise ValueError(f"phase-2 loss must be 'mse' or 'nll', got {phase2_loss!r}")
+    return "model" if phase2_loss == "mse" else "model_nll"
 
 
 # Benchmarks: beta schedule chosen by `python -m experiments.sensitivity` on in-distribution
@@ -188,20 +210,28 @@ SMOKE = dict(n_tasks=64, points_per_task=32, chunk_tasks=32, n_test=4, seeds=(0,
 # test sets on the robots, and five training seeds on the benchmarks, three on the robots.
 PAPER_TRIALS = {"branin": 100, "hartmann": 40}
 PROTOCOLS = ("default", "paper")
-# the rows of supp. Table 10 (benchmarks), and OCCAM with the NLL phase-2 loss beside the paper's MSE;
+# OCCAM's phase-2 loss at the paper's trial counts, chosen on validation parameters over five training
+# seeds at each loss's own validated schedule (`python -m experiments.sensitivity --protocol paper
+# --train-seeds 5 --model model|model_nll`, docs/results.md).  Hartmann: NLL 0.42e-4 (between training
+# seeds +- 0.28) against MSE 11.7e-4 (+- 4.2), apart by far more than the seed spread.  Branin: MSE 1.16
+# (+- 0.22) against NLL 1.29 (+- 0.76), within the spread, so the paper's MSE stays.  A system not listed
+# keeps the paper's MSE.
+PAPER_OCCAM_LOSS = {"hartmann": "nll"}
+# the rows of supp. Table 10 (benchmarks), and OCCAM with the other phase-2 loss beside it;
 # the robots' paper runs evaluate every method
-PAPER_ROWS = {s: ("F-PACOH", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM", "OCCAM (NLL loss)")
+PAPER_ROWS = {s: ("F-PACOH", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM",
+                  "OCCAM (MSE loss)" if PAPER_OCCAM_LOSS.get(s) == "nll" else "OCCAM (NLL loss)")
               for s in PAPER_TRIALS}
 
 
-# (beta0, beta_last) of the linear schedule at the paper's trial counts, chosen on validation parameters
-# over the five training seeds' MSE models (`python -m experiments.sensitivity --protocol paper
-# --train-seeds 5`, docs/results.md); a system not listed keeps its default schedule's end points
-PAPER_BETA = {"branin": (0.5, 0.0), "hartmann": (1.0, -1.0)}
+# (beta0, beta_last) of the OCCAM rows' linear schedule at the paper's trial counts, chosen on validation
+# parameters over the five training seeds' models of OCCAM's loss (the sensitivity command above; docs/
+# results.md); a system not listed keeps its default schedule's end points
+PAPER_BETA = {"branin": (0.5, 0.0), "hartmann": (0.5, -0.5)}
 # rows with their own schedule at the paper's trial counts, each chosen on the same validation parameters
-# (`--model model_nll` over five trainings, `--method F-PACOH` over three on Branin and two on Hartmann)
+# (the other loss's models over five trainings, `--method F-PACOH` over three on Branin and two on Hartmann)
 PAPER_ROW_BETA = {"branin": (("OCCAM (NLL loss)", 2.0, -0.5), ("F-PACOH", 2.0, 0.0)),
-                  "hartmann": (("OCCAM (NLL loss)", 0.5, -0.5), ("F-PACOH", 2.0, 0.0))}
+                  "hartmann": (("OCCAM (MSE loss)", 1.0, -1.0), ("F-PACOH", 2.0, 0.0))}
 
 
 # system options of the paper's protocol: the race car with the original code's braking and crash
@@ -229,7 +259,7 @@ def with_system_options(cfg: ExperimentConfig, options) -> ExperimentConfig:
 
 def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
     """``cfg`` under the paper's protocol (beta schedule: ``PAPER_BETA`` over the new trial count;
-    system options: ``PAPER_SYSTEM_OPTIONS``)."""
+    OCCAM's phase-2 loss: ``PAPER_OCCAM_LOSS``; system options: ``PAPER_SYSTEM_OPTIONS``)."""
     cfg = with_system_options(cfg, PAPER_SYSTEM_OPTIONS.get(cfg.system, ()))
     if cfg.system in PAPER_TRIALS:
         n, s = PAPER_TRIALS[cfg.system], cfg.search
@@ -237,7 +267,8 @@ def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
         # uniform candidates plus only the last chosen gains (no jittered copies of previous optima)
         search = dataclasses.replace(s, n_previous=1, n_jitter=0, **linear_beta(beta0, beta_last, n))
         return cfg.scaled(n_trials=n, search=search, train_seeds=tuple(range(5)),
-                          row_beta=PAPER_ROW_BETA.get(cfg.system, ()))
+                          row_beta=PAPER_ROW_BETA.get(cfg.system, ()),
+                          occam_loss=PAPER_OCCAM_LOSS.get(cfg.system, cfg.occam_loss))
     return cfg.scaled(test_set="in_distribution", train_seeds=tuple(range(3)))
 
 

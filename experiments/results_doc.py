@@ -22,8 +22,10 @@ means, the part of the spread that a new training run would change; *per-vector 
 paper's convention (for each test vector the std over all its runs, root-mean-squared over the
 vectors).  Robot rows give the reported reward (fixed per-system normaliser, a crashed run scores
 0 from its crash on) and the crash rate.  Folders named `<system>_paper` were made with
-`--protocol paper` (100 trials on Branin, 40 on Hartmann, uniform candidates; in-distribution test
-sets on the robots; the race car under the original code's braking and crash rules)."""
+`--protocol paper` (100 trials on Branin, 40 on Hartmann, uniform candidates; on Hartmann the OCCAM
+rows run the NLL phase-2 loss, which validation chose over the paper's MSE, and the MSE model is the
+row beside them; in-distribution test sets on the robots; the race car under the original code's
+braking and crash rules)."""
 
 TABLES = ("table", "search", "loss_comparison", "mass_drop", "friction_sweep", "drifting_grip", "sensitivity",
           "sensitivity_model_nll", "sensitivity_f_pacoh")

@@ -28,7 +28,8 @@ import jax
 import numpy as np
 
 from experiments import baselines, extras, report
-from experiments.configs import PAPER_MINUTES, PAPER_ROWS, PROTOCOLS, ExperimentConfig, get_config, with_system_options
+from experiments.configs import (PAPER_MINUTES, PAPER_ROWS, PROTOCOLS, ExperimentConfig, get_config, model_kind,
+                                with_system_options)
 from occam_jax import adapters, checkpoint, dataset, distributed
 from occam_jax.baselines.lkgp import lk_gp
 from occam_jax.evaluate import Episode, evaluate
@@ -73,21 +74,21 @@ def stage_train(cfg: ExperimentConfig, root: Path, progress: bool = True, phase2
     system = system_of(cfg)
     data = dataset.load(root / "dataset", system)
     tcfg = cfg.train if phase2_loss is None else dataclasses.replace(cfg.train, phase2_loss=phase2_loss)
-    suffix = "" if tcfg.phase2_loss == "mse" else f"_{tcfg.phase2_loss}"
+    kind = model_kind(tcfg.phase2_loss)
     mcfg = ModelConfig.for_system(system, **cfg.model_sizes())
     fp = train_fingerprint(cfg, root, tcfg.phase2_loss)
     t0 = time.time()
-    trained = fit_seeds(system, mcfg, tcfg, data, list(cfg.train_seeds), root / f"train{suffix}", fp,
+    trained = fit_seeds(system, mcfg, tcfg, data, list(cfg.train_seeds), root / kind.replace("model", "train"), fp,
                         progress=progress)
     outs = []
     for seed, (final, phase1, log) in zip(cfg.train_seeds, trained):  # every process saves; process 0 writes
         extra = dict(system=system.name, train=dataclasses.asdict(tcfg), seed=seed, log=log)
-        outs.append(checkpoint.save_model(model_dir(root, seed, f"model{suffix}"), final, extra, fingerprint=fp))
-        if suffix == "":
+        outs.append(checkpoint.save_model(model_dir(root, seed, kind), final, extra, fingerprint=fp))
+        if kind == "model":
             checkpoint.save_model(model_dir(root, seed, "model_phase1"), phase1, extra, fingerprint=fp)
         if not distributed.is_main():
             continue
-        report.plot_training(log, model_dir(root, seed, f"training{suffix}.png"),
+        report.plot_training(log, model_dir(root, seed, kind.replace("model", "training") + ".png"),
                              f"{system.name}: meta-training ({tcfg.phase2_loss}), seed {seed}")
         last = log[-1]
         print(f"[train] {system.name} ({tcfg.phase2_loss}) seed {seed}: val filter MSE {last['filter_mse']:.4f}, "
@@ -159,18 +160,20 @@ def method_builders(cfg: ExperimentConfig, root: Path, system) -> dict[str, Call
 
         return build
 
+    occam = cfg.occam_model()
     out = {
-        "OCCAM": learned(adapters.occam),
+        "OCCAM": learned(adapters.occam, occam),
         "OCCAM (no-meta)": learned(adapters.no_meta, "model_phase1"),
-        "OCCAM (context-only)": learned(adapters.context_only),
-        "OCCAM + refine": learned(adapters.occam, search=refine_search(cfg)),
+        "OCCAM (context-only)": learned(adapters.context_only, occam),
+        "OCCAM + refine": learned(adapters.occam, occam, search=refine_search(cfg)),
         "LK-GP": learned(lk_gp_adapter, "model_phase1", options={}, n_trials=cfg.n_trials),
         **{b.row: baseline(b) for b in baselines.baselines(cfg, system).values()},
     }
     if cfg.search.safe_mode:  # the paper's search beside the safe mode
-        out["OCCAM (paper)"] = learned(adapters.occam, search=cfg.search.paper())
-    out["OCCAM (NLL loss)"] = learned(adapters.occam, "model_nll", search=cfg.search_for("OCCAM (NLL loss)"),
-                                      optional=True)
+        out["OCCAM (paper)"] = learned(adapters.occam, occam, search=cfg.search.paper())
+    variant = cfg.loss_variant_row()  # OCCAM on the model of the other phase-2 loss, where trained
+    out[variant] = learned(adapters.occam, model_kind(cfg.loss_variant()), search=cfg.search_for(variant),
+                           optional=True)
     if system.is_robot:  # the fixed-gain baselines: nominal gains, on the system and on its controller variants
         for name, variant in {"Nominal": system, **system.baseline_variants()}.items():
             out[name] = lambda name=name, variant=variant: Method((adapters.nominal(variant),), variant,
@@ -327,10 +330,12 @@ def write_reports(cfg: ExperimentConfig, root: Path, system, results: dict, titl
     if search_rows:
         report.write_table(search_rows, root / "search", f"{system.name}: random search vs + gradient refinement "
                                                           "(equal model-evaluation budget)")
-    if "OCCAM (NLL loss)" in results:
-        report.write_table(report.benchmark_rows(system.name, {m: results[m] for m in ("OCCAM", "OCCAM (NLL loss)")},
+    variant = cfg.loss_variant_row()
+    if variant in results:
+        report.write_table(report.benchmark_rows(system.name, {m: results[m] for m in ("OCCAM", variant)},
                                                  cfg.last_k), root / "loss_comparison",
-                           f"{system.name}: phase-2 loss, filter-then-predict MSE vs ALPaCA NLL")
+                           f"{system.name}: phase-2 loss, OCCAM ({cfg.occam_loss.upper()}, its loss here) vs "
+                           f"{variant} (MSE: filter-then-predict, the paper's; NLL: ALPaCA)")
     report.plot_best_so_far(system.name, {k: report.pool(v) for k, v in results.items()}, root / "best_per_trial.png")
     print(md)
 

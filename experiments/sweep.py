@@ -658,7 +658,8 @@ def build_methods(names: list[str], cfg, root: Path, system) -> tuple[dict[str, 
     from occam_jax import adapters
 
     fixed = {"Nominal": system, **system.baseline_variants()}
-    learned = ("OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM + refine", "OCCAM (NLL loss)")
+    learned = ("OCCAM", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM + refine", "OCCAM (NLL loss)",
+               "OCCAM (MSE loss)")
     unknown = [n for n in names if n not in fixed and n not in learned]
     if unknown:
         raise SweepError(f"unknown method(s) {unknown}; valid: {', '.join(list(learned) + list(fixed))}")

@@ -103,7 +103,7 @@ def test_n_tasks_runs_another_dataset_size_in_its_own_folder(tmp_path):
 
 def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
     """supp. Fig. 1: 100 Branin and 40 Hartmann trials, uniform candidates; Table 11: in-distribution robots."""
-    from experiments.configs import PAPER_BETA, get_config
+    from experiments.configs import PAPER_BETA, PAPER_ROWS, get_config
 
     last = lambda c: c.search.beta0 + c.search.beta_step * (c.n_trials - 1)  # noqa: E731
     for name, trials in (("branin", 100), ("hartmann", 40)):
@@ -117,6 +117,10 @@ def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
             own = paper.scaled(search=paper.search_for(row))
             assert np.isclose(own.search.beta0, b0) and np.isclose(last(own), b1)
         assert paper.search_for("Reptile") == paper.search
+        assert paper.loss_variant_row() in PAPER_ROWS[name] and "OCCAM" in PAPER_ROWS[name]
+    # Hartmann's OCCAM rows run the loss chosen on validation (NLL), the default keeps the paper's MSE
+    assert get_config("hartmann", protocol="paper").occam_loss == "nll"
+    assert get_config("hartmann").occam_loss == get_config("branin", protocol="paper").occam_loss == "mse"
     robot = get_config("racecar", protocol="paper")
     assert robot.test_set == "in_distribution" and len(robot.train_seeds) >= 3
     # the car under the original code's braking and crash rules; the default keeps the project's
@@ -125,6 +129,32 @@ def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
     assert (default_car.braking, default_car.crash_rule) == ("curvature", "any_step")
     with pytest.raises(ValueError, match="protocol"):
         get_config("branin", protocol="nope")
+
+
+def test_occam_rows_run_the_model_of_the_configs_phase2_loss_and_the_other_loss_is_the_row_beside(smoke_results):
+    """occam_loss='nll' (the paper protocol's Hartmann): OCCAM and context-only load the NLL trainings,
+    'OCCAM (MSE loss)' the MSE ones with its own schedule; the default keeps MSE with the NLL row beside."""
+    from experiments.configs import get_config
+    from occam_jax import checkpoint
+
+    assert run.main(["train-nll", "--system", "branin", "--smoke", "--results", str(smoke_results.parent),
+                     "--no-progress"]) == 0
+    base = get_config("branin", smoke=True)
+    system = run.system_of(base)
+    nll = base.scaled(occam_loss="nll", row_beta=(("OCCAM (MSE loss)", 2.0, -1.0),))
+    rows = ["OCCAM", "OCCAM (context-only)", "OCCAM (MSE loss)", "OCCAM (NLL loss)"]
+    loaded = {k: checkpoint.load_model(run.model_dir(smoke_results, base.train_seeds[0], k))
+              for k in ("model", "model_nll")}
+    assert not np.allclose(loaded["model"].prior_mean, loaded["model_nll"].prior_mean)  # the test can tell them apart
+    for cfg, occam_kind, variant, variant_kind in ((nll, "model_nll", "OCCAM (MSE loss)", "model"),
+                                                   (base, "model", "OCCAM (NLL loss)", "model_nll")):
+        built = run.methods(cfg, smoke_results, system, rows)
+        assert set(built) == {"OCCAM", "OCCAM (context-only)", variant}
+        for row, kind in (("OCCAM", occam_kind), ("OCCAM (context-only)", occam_kind), (variant, variant_kind)):
+            np.testing.assert_array_equal(built[row].adapters[0].model.prior_mean, loaded[kind].prior_mean)
+    assert nll.search_for("OCCAM (MSE loss)").beta0 == 2.0 and nll.search_for("OCCAM").beta0 == base.search.beta0
+    with pytest.raises(ValueError, match="phase-2 loss"):
+        base.scaled(occam_loss="l1").occam_model()
 
 
 def test_paper_prints_an_estimate_for_every_system_of_make_paper():

@@ -101,6 +101,14 @@ def compile_count() -> int:
     return sum(f._cache_size() for f in _PROGRAMS.values())
 
 
+def balanced_chunk(n: int, chunk: int) -> int:
+    """Rows per call when ``n`` rows run in calls of at most ``chunk``: as few calls as that allows,
+    all of one size (one compile) and as equal as possible, so that the last call is not mostly
+    padding (360 runs in chunks of 256 would simulate 512)."""
+    calls = -(-n // max(chunk, 1))
+    return -(-n // calls)
+
+
 def evaluate(system: System, adapter, params, tasks, seeds, n_trials: int, chunk: int = 256, progress: bool = True,
              desc: str = "eval", param_schedules=None) -> Episode:
     """Every (run, seed) pair of a test set in vmapped, device-sharded calls of one compiled program.
@@ -118,7 +126,7 @@ def evaluate(system: System, adapter, params, tasks, seeds, n_trials: int, chunk
     if param_schedules is not None:
         batch["schedule"] = rep(param_schedules)
     n = R * S
-    size = min(chunk, n)
+    size = balanced_chunk(n, chunk)
     fn = batched_episode(system, n_trials)
     parts = []
     with tqdm(total=n, desc=desc, unit="run", disable=not progress) as bar:

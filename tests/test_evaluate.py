@@ -7,7 +7,7 @@ import numpy as np
 
 from experiments import report
 from occam_jax.adapters import NominalAdapter, occam
-from occam_jax.evaluate import Episode, evaluate
+from occam_jax.evaluate import Episode, balanced_chunk, evaluate
 from occam_jax.model import ModelConfig, init_model
 from occam_jax.search import SearchConfig
 from toys import SCALERS, SYSTEM
@@ -50,3 +50,23 @@ def test_robot_table_counts_crashes_and_zeroes_crashed_rewards():
     # run 1: (3+4)/2 = 3.5; run 2 crashed in trial 1, so its last two count 0 -> mean 1.75
     assert row["final reward (last 2, crash = 0)"].startswith("1.750")
     assert row["final reward (runs without crash)"].startswith("3.500")
+
+
+def test_chunks_are_as_few_as_the_limit_allows_and_pad_less_than_one_row_per_call():
+    for n in (1, 7, 200, 256, 257, 360, 512, 513, 5000):
+        for limit in (1, 64, 256):
+            size = balanced_chunk(n, limit)
+            calls = -(-n // size)
+            assert size <= limit and calls == -(-n // limit)  # no more calls than the limit forces
+            assert calls * size - n < calls  # the padding is under one row per call
+    assert balanced_chunk(360, 256) == 180
+
+
+def test_an_evaluation_in_several_calls_equals_one_call():
+    cfg = ModelConfig.for_system(SYSTEM, hidden=(8,), n_bases=3, encoder_hidden=(4,), latent_dim=2)
+    adapter = occam(init_model(cfg, SCALERS, jax.random.PRNGKey(0)), SearchConfig(n_samples=16, n_previous=4))
+    params = np.linspace(0.1, 0.9, 5, dtype=np.float32)[:, None]
+    one, split = (evaluate(SYSTEM, adapter, params, jnp.zeros((5, 0)), [0, 1], 4, chunk=c, progress=False)
+                  for c in (10, 3))
+    for a, b in zip(one, split):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)

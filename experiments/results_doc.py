@@ -76,9 +76,10 @@ def table11_section(root: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-def section(folder: Path) -> str:
+def section(folder: Path, name: str | None = None) -> str:
+    """The tables of one results folder under the heading ``name`` (default the folder's name)."""
     prov = json.loads((folder / "provenance.json").read_text()) if (folder / "provenance.json").exists() else {}
-    lines = [f"## {folder.name}", ""]
+    lines = [f"## {name or folder.name}", ""]
     if prov:
         dirty = " (with uncommitted changes)" if prov.get("dirty") else ""
         lines += [f"Made by `{prov['command']}` at commit `{prov['commit']}`{dirty}, config `{prov['config']}` "
@@ -132,7 +133,9 @@ def main(argv=None) -> int:
     ap.add_argument("--note", default="", help="a line on the run conditions (e.g. other jobs sharing the machine)")
     args = ap.parse_args(argv)
     root = Path(args.results)
-    folders = sorted(p for p in root.glob("*") if (p / "table.md").exists())
+    # each system's folder, then the folders of its other test sets (<folder>/<test set>/, e.g. a paper
+    # folder's out-of-distribution evaluation)
+    folders = sorted(p for p in [*root.glob("*"), *root.glob("*/*")] if (p / "table.md").exists())
     if not folders:
         print(f"error: no results/<system>/table.md under {root}; run `make eval SYSTEM=...` first")
         return 2
@@ -145,7 +148,8 @@ def main(argv=None) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     benches = [bench_section(p) for p in sorted(root.glob("bench*.json"))]
     table11 = [t for t in (table11_section(root),) if t]
-    Path(args.out).write_text("\n".join(head + table11 + [section(f) for f in folders] + benches) + "\n")
+    sections = [section(f, f.relative_to(root).as_posix()) for f in folders]
+    Path(args.out).write_text("\n".join(head + table11 + sections + benches) + "\n")
     print(f"[report] {len(folders)} system(s) -> {args.out}")
     return 0
 

@@ -1,11 +1,13 @@
-"""The pipeline: ``python -m experiments.run {dataset,train,train-nll,train-baselines,eval,all,paper,normaliser,sweep}
---system NAME``.
+"""The pipeline: ``python -m experiments.run {dataset,train,train-nll,train-baselines,eval,eval-ood,all,paper,
+normaliser,sweep} --system NAME``.
 
 Everything goes under ``<results>/<system>/``: ``dataset/`` (resumable chunks + dataset.npz),
 ``train/`` (orbax training checkpoints, resumable), ``models/seed_<k>/{model,model_phase1,reptile,fpacoh}`` (one
 trained model per training seed; ``model_nll`` for the ALPaCA-loss variant), ``eval/<method>/``
 (one file per finished method and training seed, so an interrupted evaluation resumes),
-``table.md``/``table.csv``, ``search.md``/``search.csv`` and the PNG figures.
+``table.md``/``table.csv``, ``search.md``/``search.csv`` and the PNG figures.  An evaluation on another
+test set than the protocol's (``--test-set NAME``, or ``eval-ood`` of a paper folder) writes the same
+files under ``<folder>/<test set>/`` with the folder's models.
 
 Every stage's output records a fingerprint of what made it.  A dataset or a training checkpoint
 made from other inputs is never resumed silently: the stage stops with one line naming the
@@ -28,7 +30,7 @@ import jax
 import numpy as np
 
 from experiments import baselines, extras, report
-from experiments.configs import (PAPER_MINUTES, PAPER_ROWS, PROTOCOLS, ExperimentConfig, get_config, model_kind,
+from experiments.configs import (PAPER_MINUTES, PAPER_ROWS, PAPER_TRIALS, PROTOCOLS, ExperimentConfig, get_config, model_kind,
                                 with_system_options)
 from occam_jax import adapters, checkpoint, dataset, distributed
 from occam_jax.baselines.lkgp import lk_gp
@@ -237,8 +239,13 @@ def evaluate_method(cfg: ExperimentConfig, root: Path, name: str, method: Method
     return eps
 
 
-def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: list[str] | None = None) -> dict:
+def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: list[str] | None = None,
+               out: Path | None = None) -> dict:
+    """Every method (or those in ``only``) on ``cfg.test_set``, with the models under ``root``; the
+    evaluation files, tables and figures go to ``out`` (default ``root``; another test set than the
+    protocol's gets its own subfolder, so neither overwrites the other)."""
     system = system_of(cfg)
+    models_root, root = root, out or root
     valid = list(method_builders(cfg, root, system))
     unknown = [n for n in only or () if n not in valid]
     if unknown:
@@ -249,7 +256,7 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
     if distributed.is_main():
         (root / "eval" / "test_params.json").write_text(json.dumps(dict(names=system.params.names,
                                                                         params=params.tolist())))
-    all_methods = methods(cfg, root, system, only)
+    all_methods = methods(cfg, models_root, system, only)
     results = {}
     for name, method in all_methods.items():
         results[name] = evaluate_method(cfg, root, name, method, params, tasks, test_fp, progress)
@@ -259,7 +266,7 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
     write_provenance(cfg, root)
     if system.is_robot:
         write_robot_reports(cfg, root, system, results, params, title)
-        for extra in cfg.extras if not only else ():
+        for extra in cfg.extras if not only and root == models_root else ():
             extras.run(extra, cfg, root, system, {k: (v.adapters, v.system) for k, v in all_methods.items()},
                        progress)
     else:
@@ -361,14 +368,16 @@ STAGES = {
     "train-nll": "meta-train the ALPaCA-NLL phase-2 variant",
     "train-baselines": "meta-train Reptile (and F-PACOH on gain-only systems) for every training seed",
     "eval": "evaluate every method on the config's test set; tables and figures",
+    "eval-ood": "evaluate every method of a robot on its out-of-distribution set -> <folder>/ood/",
     "all": "dataset, train and eval",
-    "paper": "the paper's comparison: dataset, train, train-nll, train-baselines and eval under --protocol paper",
+    "paper": "the paper's comparison: dataset, train, train-nll, train-baselines, eval and (robots) eval-ood "
+             "under --protocol paper",
     "normaliser": "regenerate the system's fixed reporting normaliser (sims/normalisers.json)",
 }
 
 
 # stages that split their work over the processes of a jax.distributed run (process 0 writes)
-MULTI_PROCESS_STAGES = ("dataset", "train", "train-nll", "eval", "all")
+MULTI_PROCESS_STAGES = ("dataset", "train", "train-nll", "eval", "eval-ood", "all")
 
 
 def system_option(text: str) -> tuple:
@@ -405,7 +414,7 @@ def parser() -> argparse.ArgumentParser:
         p.add_argument("--system-option", action="append", default=[], metavar="NAME=VALUE", type=system_option,
                        help="set a system option over the config's (repeatable), e.g. braking=curvature")
         distributed.add_arguments(p)
-        if stage in ("eval", "all", "paper"):
+        if stage in ("eval", "eval-ood", "all", "paper"):
             p.add_argument("--only", default=None, help="comma-separated method names to evaluate (default: all)")
             p.add_argument("--test-set", default=None, help="evaluation set by name (default: the config's, 'ood')")
     from experiments import sweep
@@ -432,6 +441,7 @@ def main(argv=None) -> int:
             if args.seeds < 1:
                 raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
             cfg = cfg.scaled(train_seeds=tuple(range(args.seeds)))
+        protocol_test_set = cfg.test_set
         if getattr(args, "test_set", None):
             cfg = cfg.scaled(test_set=args.test_set)
         if args.system_option:
@@ -462,8 +472,10 @@ def main(argv=None) -> int:
     distributed.barrier("experiments.run.fresh")
     root.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
+    robot = args.system not in PAPER_TRIALS
     stages = {"all": ["dataset", "train", "eval"],
-              "paper": ["dataset", "train", "train-nll", "train-baselines", "eval"]}.get(args.stage, [args.stage])
+              "paper": ["dataset", "train", "train-nll", "train-baselines", "eval"] + ["eval-ood"] * robot
+              }.get(args.stage, [args.stage])
     only = args.only.split(",") if getattr(args, "only", None) else None
     if args.stage == "paper" and only is None:
         only = list(PAPER_ROWS.get(args.system, ())) or None
@@ -481,8 +493,13 @@ def main(argv=None) -> int:
                 stage_train(cfg, root, progress, phase2_loss="nll")
             elif stage == "train-baselines":
                 baselines.stage_train_baselines(cfg, root, system_of(cfg), model_dir)
+            elif stage == "eval-ood":
+                if cfg.test_set == "ood":
+                    raise ValueError(f"{args.system}'s test set under this protocol is already 'ood': run `eval`")
+                stage_eval(cfg.scaled(test_set="ood"), root, progress, only=only, out=root / "ood")
             else:
-                stage_eval(cfg, root, progress, only=only)
+                stage_eval(cfg, root, progress, only=only,
+                           out=None if cfg.test_set == protocol_test_set else root / cfg.test_set)
             elapsed[stage] = round(time.time() - t0, 1)
             if len(stages) > 1:
                 print(f"[{stage}] stage done in {elapsed[stage]:.0f} s")

@@ -1,4 +1,5 @@
 """The command-line pipeline end to end on a tiny Branin, and its error handling."""
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import run
+from experiments.configs import get_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,6 +64,24 @@ def test_rerunning_eval_reuses_finished_methods_and_recomputes_stale_ones(smoke_
     with np.load(stale) as f:
         assert str(f["fingerprint"]) == str(arrays["fingerprint"])  # recomputed with the right fingerprint
         np.testing.assert_array_equal(f["gains"], arrays["gains"])
+
+
+def test_another_test_set_is_evaluated_into_its_own_subfolder_with_the_folders_models(smoke_results, capsys):
+    table = smoke_results / "table.md"
+    before = (table.read_text(), table.stat().st_mtime_ns)
+    assert run.main(["eval", "--system", "branin", "--smoke", "--results", str(smoke_results.parent),
+                     "--no-progress", "--only", "OCCAM", "--test-set", "in_distribution"]) == 0
+    other = smoke_results / "in_distribution"
+    assert "in_distribution test set" in (other / "table.md").read_text()
+    assert (other / "eval" / "occam" / "seed_0.npz").exists() and not (other / "models").exists()
+    assert (table.read_text(), table.stat().st_mtime_ns) == before  # the protocol's table is untouched
+    params = json.loads((other / "eval" / "test_params.json").read_text())["params"]
+    box = run.system_of(get_config("branin")).params
+    assert np.all((np.asarray(params) >= box.train.low) & (np.asarray(params) <= box.train.high))
+    # the benchmarks' test set is already out of distribution: eval-ood says so
+    assert run.main(["eval-ood", "--system", "branin", "--smoke", "--results", str(smoke_results.parent),
+                     "--no-progress"]) == 2
+    assert "already 'ood'" in capsys.readouterr().err
 
 
 def test_unknown_method_names_list_the_valid_ones(smoke_results, capsys):

@@ -42,3 +42,14 @@ def test_table11_puts_the_papers_row_beside_ours_for_each_robot_found(tmp_path):
     assert rows["OCCAM (paper)"][:3] == ["-", "-", "-"] and rows["OCCAM (paper)"][5] == "-"
     assert rows["LK-GP"][2] == "0.49 ± 0.08, 0 %"  # a paper row that we did not run still shows the paper's
     assert results_doc.table11_section(tmp_path / "nothing") == ""
+
+
+def test_report_gives_a_folders_other_test_set_its_own_section(tmp_path):
+    for sub, title in (("racecar_paper", "in_distribution"), ("racecar_paper/ood", "ood")):
+        (tmp_path / sub).mkdir(parents=True)
+        (tmp_path / sub / "table.md").write_text(f"### racecar: {title} test set\n")
+    out = tmp_path / "results.md"
+    assert results_doc.main(["--results", str(tmp_path), "--out", str(out)]) == 0
+    text = out.read_text()
+    first, second = text.index("## racecar_paper\n"), text.index("## racecar_paper/ood\n")
+    assert first < text.index("in_distribution test set") < second < text.index("ood test set")

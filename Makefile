@@ -7,8 +7,10 @@ export OPENBLAS_NUM_THREADS ?= 1
 # N_TASKS=1500 runs a dataset size other than the config's (results/<system>_<N>tasks/)
 # SEEDS=5 trains (and evaluates) five training seeds in one compiled program
 RUN_OPTS := $(if $(N_TASKS),--n-tasks $(N_TASKS)) $(if $(SEEDS),--seeds $(SEEDS))
-# training gets one JAX CPU device per core and splits its seeds over them (no effect on a GPU);
-# CPU_DEVICES=1 trains on one.  Every other target and the tests run on JAX's one CPU device.
+# the pipeline's targets give JAX one CPU device per core and split their batch (tasks, training seeds,
+# test runs) over them, since one CPU device computes on about one core (a 64-robot quadruped
+# evaluation: 5.65 s on one device, 2.85 s on two; no effect on a GPU); CPU_DEVICES=1 runs on one.
+# The tests run on JAX's one CPU device.
 CPU_DEVICES ?= $(shell nproc 2>/dev/null || echo 1)
 DEVICES_ENV := XLA_FLAGS="--xla_force_host_platform_device_count=$(CPU_DEVICES) $(XLA_FLAGS)"
 
@@ -23,7 +25,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 dataset: $(STAMP)
-	$(PY) -m experiments.run dataset --system $(SYSTEM) $(RUN_OPTS)
+	$(DEVICES_ENV) $(PY) -m experiments.run dataset --system $(SYSTEM) $(RUN_OPTS)
 
 train: $(STAMP)
 	$(DEVICES_ENV) $(PY) -m experiments.run train --system $(SYSTEM) $(RUN_OPTS)
@@ -32,27 +34,27 @@ train-nll: $(STAMP)
 	$(DEVICES_ENV) $(PY) -m experiments.run train-nll --system $(SYSTEM) $(RUN_OPTS)
 
 eval: $(STAMP)
-	$(PY) -m experiments.run eval --system $(SYSTEM) $(RUN_OPTS)
+	$(DEVICES_ENV) $(PY) -m experiments.run eval --system $(SYSTEM) $(RUN_OPTS)
 
 all: $(STAMP)
-	$(PY) -m experiments.run all --system $(SYSTEM) $(RUN_OPTS)
+	$(DEVICES_ENV) $(PY) -m experiments.run all --system $(SYSTEM) $(RUN_OPTS)
 
 # Reptile and F-PACOH for every training seed; `make eval` then adds their rows
 baselines: $(STAMP)
-	$(PY) -m experiments.run train-baselines --system $(SYSTEM) $(RUN_OPTS)
+	$(DEVICES_ENV) $(PY) -m experiments.run train-baselines --system $(SYSTEM) $(RUN_OPTS)
 
 # the paper's comparison (supp. Tables 10-11) on PAPER_SYSTEMS, resumable, then docs/results.md
 PAPER_SYSTEMS ?= branin hartmann racecar quadrotor quadruped
 paper: $(STAMP)
-	for s in $(PAPER_SYSTEMS); do $(PY) -m experiments.run paper --system $$s $(RUN_OPTS) || exit 1; done
+	for s in $(PAPER_SYSTEMS); do $(DEVICES_ENV) $(PY) -m experiments.run paper --system $$s $(RUN_OPTS) || exit 1; done
 	$(PY) -m experiments.results_doc
 
 # SWEEP="--param friction_limit=200:500:32" sweeps parameters with the trained model (python -m experiments.sweep -h)
 sweep: $(STAMP)
-	$(PY) -m experiments.sweep --system $(SYSTEM) $(if $(N_TASKS),--n-tasks $(N_TASKS)) $(SWEEP)
+	$(DEVICES_ENV) $(PY) -m experiments.sweep --system $(SYSTEM) $(if $(N_TASKS),--n-tasks $(N_TASKS)) $(SWEEP)
 
 smoke: $(STAMP)
-	$(PY) -m experiments.run all --system $(SYSTEM) --smoke --results results/smoke --fresh
+	$(DEVICES_ENV) $(PY) -m experiments.run all --system $(SYSTEM) --smoke --results results/smoke --fresh
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -241,19 +241,21 @@ PAPER_SYSTEM_OPTIONS = {"racecar": (("braking", "steer"), ("crash_rule", "final"
 
 # minutes per stage of `python -m experiments.run paper --system <name>` from scratch on the project's
 # 2-core CPU, each measured while one or two other heavy jobs shared it (docs/results.md); `paper` prints
-# them as its estimate.  The quadruped's evaluation is extrapolated from 6 of its 25 method x
-# training-seed evaluations (about 6 min each); the others are measured whole.  The robots'
-# out-of-distribution evaluations (eval-ood): the race car's measured, the others the in-distribution
-# ones scaled by their run counts (quadruped: the same 360 runs; quadrotor: 240 runs against 75).
+# them as its estimate.  The quadruped's evaluation is extrapolated from 13 of its 25 method x
+# training-seed evaluations (318 s each on average); the others are measured whole.  The robots'
+# out-of-distribution evaluations (eval-ood): the race car's and the quadrotor's measured (one CPU
+# device), the quadruped's the same as its in-distribution one (the same 360 runs).  On one JAX CPU
+# device; `make paper` runs on one per core (the evaluation of a 64-robot quadruped batch: 1.98x as fast
+# on two devices as on one).
 PAPER_MINUTES: dict[str, dict[str, float]] = {
     "branin": {"dataset": 0.1, "train": 1.5, "train-nll": 1.9, "train-baselines": 6.9, "eval": 9.7},
     "hartmann": {"dataset": 0.1, "train": 2.1, "train-nll": 2.5, "train-baselines": 12.8, "eval": 4.4},
     "racecar": {"dataset": 3.2, "train": 3.0, "train-nll": 4.4, "train-baselines": 11.6, "eval": 14.7,
                 "eval-ood": 9.4},
     "quadrotor": {"dataset": 12.8, "train": 6.8, "train-nll": 9.1, "train-baselines": 15.6, "eval": 11.4,
-                  "eval-ood": 36.0},
-    "quadruped": {"dataset": 17.8, "train": 1.4, "train-nll": 1.5, "train-baselines": 3.9, "eval": 150.0,
-                  "eval-ood": 150.0},
+                  "eval-ood": 18.1},
+    "quadruped": {"dataset": 17.8, "train": 1.4, "train-nll": 1.5, "train-baselines": 3.9, "eval": 132.0,
+                  "eval-ood": 132.0},
 }
 
 

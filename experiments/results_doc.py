@@ -135,7 +135,8 @@ def main(argv=None) -> int:
     root = Path(args.results)
     # each system's folder, then the folders of its other test sets (<folder>/<test set>/, e.g. a paper
     # folder's out-of-distribution evaluation)
-    folders = sorted(p for p in [*root.glob("*"), *root.glob("*/*")] if (p / "table.md").exists())
+    systems = [p for p in root.glob("*") if (p / "table.md").exists()]
+    folders = sorted(systems + [q for p in systems for q in p.glob("*") if (q / "table.md").exists()])
     if not folders:
         print(f"error: no results/<system>/table.md under {root}; run `make eval SYSTEM=...` first")
         return 2

@@ -45,7 +45,7 @@ def test_table11_puts_the_papers_row_beside_ours_for_each_robot_found(tmp_path):
 
 
 def test_report_gives_a_folders_other_test_set_its_own_section(tmp_path):
-    for sub, title in (("racecar_paper", "in_distribution"), ("racecar_paper/ood", "ood")):
+    for sub, title in (("racecar_paper", "in_distribution"), ("racecar_paper/ood", "ood"), ("smoke/branin", "x")):
         (tmp_path / sub).mkdir(parents=True)
         (tmp_path / sub / "table.md").write_text(f"### racecar: {title} test set\n")
     out = tmp_path / "results.md"
@@ -53,3 +53,4 @@ def test_report_gives_a_folders_other_test_set_its_own_section(tmp_path):
     text = out.read_text()
     first, second = text.index("## racecar_paper\n"), text.index("## racecar_paper/ood\n")
     assert first < text.index("in_distribution test set") < second < text.index("ood test set")
+    assert "smoke" not in text  # a folder of systems (make smoke's) is not a system's test set

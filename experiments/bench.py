@@ -9,7 +9,8 @@ in the table and the JSON and makes the exit status 1; the others still run.
 Targets (2-core CPU): a 1500-task phase-2 epoch < 2 s, one adapt_gains call with 10,000
 candidates < 5 ms, 1,024 robots x 2,048 candidates < 0.5 s (``_shared``: the same with one
 uniform candidate set for all robots, ``SearchConfig.shared_candidates``), the race car's
-1500 x 64 dataset < 120 s.
+1500 x 64 dataset < 120 s.  ``quadruped.eval_devices`` times a 64-robot quadruped evaluation on one
+JAX CPU device and on one per core (``experiments.bench_devices``; the Makefile's device setting).
 """
 from __future__ import annotations
 
@@ -225,9 +226,10 @@ BENCHES = [
     ("evaluate.compiles", lambda a: _lazy("experiments.bench_compile", "compile_counts")()),
     ("branin.seed_ratio", lambda a: _lazy("experiments.bench_train", "seed_ratio")("branin")),
     ("racecar.seed_ratio", lambda a: _lazy("experiments.bench_train", "seed_ratio")("racecar")),
+    ("quadruped.eval_devices", lambda a: _lazy("experiments.bench_devices", "eval_devices")("quadruped")),
 ]
 # entries whose own keys do not name their system: their results are filed under the entry's name
-PREFIXED = ("evaluate.compiles", "branin.seed_ratio", "racecar.seed_ratio")
+PREFIXED = ("evaluate.compiles", "branin.seed_ratio", "racecar.seed_ratio", "quadruped.eval_devices")
 
 
 def _lazy(module: str, name: str):

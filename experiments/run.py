@@ -30,8 +30,8 @@ import jax
 import numpy as np
 
 from experiments import baselines, extras, report
-from experiments.configs import (PAPER_MINUTES, PAPER_ROWS, PAPER_TRIALS, PROTOCOLS, ExperimentConfig, get_config, model_kind,
-                                with_system_options)
+from experiments.configs import (PAPER_MINUTES, PAPER_ROWS, PAPER_TRIALS, PROTOCOLS, ExperimentConfig, get_config,
+                                model_kind, with_system_options)
 from occam_jax import adapters, checkpoint, dataset, distributed
 from occam_jax.baselines.lkgp import lk_gp
 from occam_jax.evaluate import Episode, evaluate

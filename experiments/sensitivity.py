@@ -85,6 +85,14 @@ SAFE_GRID = (
     ("warm + improve 1", dict(improve_kappa=1.0), True),
     ("warm + improve 1 + trust 0.2 + chance 0.8, kappa 1",
      dict(improve_kappa=1.0, trust_radius=0.2, min_survival=0.8, survival_kappa=1.0), True),
+    ("drop 0, kappa 1", dict(survival_drop=0.0, survival_kappa=1.0), None),
+    ("improve 1 + drop 0", dict(improve_kappa=1.0, survival_drop=0.0), None),
+    ("improve 1 + drop 0, kappa 1", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=1.0), None),
+    ("improve 1 + drop 0.02, kappa 1", dict(improve_kappa=1.0, survival_drop=0.02, survival_kappa=1.0), None),
+    ("improve 1 + drop 0, kappa 2", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=2.0), None),
+    ("improve 1 + drop 0, kappa 1 + chance 0.8",
+     dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=1.0, min_survival=0.8), None),
+    ("warm + improve 1 + drop 0, kappa 1", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=1.0), True),
 )
 
 
@@ -160,11 +168,12 @@ def safe_grid(cfg, system, model, root: Path, seeds, n_val: int, only=None) -> s
         stats.append(st)
         rows.append(dict(setting=label, min_survival=search.min_survival, survival_kappa=search.survival_kappa,
                          trust_radius=search.trust_radius, improve_kappa=search.improve_kappa,
+                         survival_drop=search.survival_drop,
                          survival_weight=search.survival_weight, warm_start=warm, **_fmt(st)))
         print(f"[safe] {label}: {_fmt(st)} ({time.time() - t0:.0f} s)", flush=True)
     best = choose_safe(stats, nominal)
     rows.append(dict(setting="Nominal", min_survival="-", survival_kappa="-", trust_radius="-", improve_kappa="-",
-                     survival_weight="-", warm_start="-", **_fmt(nominal)))
+                     survival_drop="-", survival_weight="-", warm_start="-", **_fmt(nominal)))
     for i, r in enumerate(rows):
         r["chosen"] = "<-" if i == best else ""
     bad, total = (sum(c[j] for c in checks) for j in (0, 1))

@@ -22,6 +22,12 @@ own std, so the uncertainty the two share cancels); when none is, the incumbent 
 for gains the posterior says are better, and returns to them when an excursion disappoints.
 ``improve_kappa = -inf`` switches it off; with no known-safe gains yet it is inactive.
 
+Survival-drop constraint (``survival_drop`` finite): a candidate is eligible only when its predicted
+survival probability is at most ``survival_drop`` below the incumbent's, at ``survival_kappa``
+posterior stds of that difference (again the difference's own std).  The incumbent ran without a
+crash, so a robot leaves it only for gains the posterior says are about as safe; when none is, the
+incumbent runs again.  ``survival_drop = inf`` switches it off.
+
 Safe set (``trust_radius < 1``): the uniform candidates are drawn inside L-inf balls of that
 radius around gains already run without a crash (and the warm-start gains), so the explored set
 starts at known-safe gains and grows with every safe observation; with no safe gains yet they
@@ -56,7 +62,7 @@ from occam_jax.filter import Belief
 from occam_jax.model import OccamModel
 
 _HYPER_FIELDS = ("beta0", "beta_step", "survival_weight", "min_survival", "survival_kappa", "trust_radius",
-                 "improve_kappa")
+                 "improve_kappa", "survival_drop")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +81,7 @@ class SearchConfig:
     survival_kappa: float = 0.0  # safe mode: posterior stds subtracted from P(survive)
     trust_radius: float = 1.0  # safe set: uniform candidates within this L-inf radius of gains run safely; 1 = off
     improve_kappa: float = -math.inf  # safe mode: posterior stds by which a candidate must beat the incumbent
+    survival_drop: float = math.inf  # safe mode: most P(survive) a candidate may lose against the incumbent; inf = off
     shared_candidates: bool = False  # under vmap: the batch's first key draws everyone's uniform candidates
     score_chunk: int = 256  # uniform candidates scored per step of a loop (0 = all at once)
 
@@ -86,6 +93,8 @@ class SearchConfig:
             raise ValueError(f"min_survival must lie in [0, 1], got {self.min_survival}")
         if math.isnan(self.improve_kappa) or self.improve_kappa == math.inf:
             raise ValueError(f"improve_kappa must be a number or -inf (off), got {self.improve_kappa}")
+        if math.isnan(self.survival_drop) or self.survival_drop < 0.0:
+            raise ValueError(f"survival_drop must be >= 0 or inf (off), got {self.survival_drop}")
         if not 0.0 < self.trust_radius <= 1.0:
             raise ValueError(f"trust_radius must lie in (0, 1], got {self.trust_radius}")
         if self.shared_candidates and self.trust_radius < 1.0:
@@ -94,13 +103,14 @@ class SearchConfig:
 
     @property
     def safe_mode(self) -> bool:
-        """Whether the chance constraint, the improvement constraint or the safe set is on."""
-        return self.min_survival > 0.0 or self.trust_radius < 1.0 or self.improve_kappa > -math.inf
+        """Whether the chance constraint, an incumbent constraint or the safe set is on."""
+        return (self.min_survival > 0.0 or self.trust_radius < 1.0 or self.improve_kappa > -math.inf
+                or self.survival_drop < math.inf)
 
     def paper(self) -> "SearchConfig":
         """The same search with the safe mode off: the paper's method (every constraint and the safe set off)."""
         return dataclasses.replace(self, min_survival=0.0, survival_kappa=0.0, trust_radius=1.0,
-                                   improve_kappa=-math.inf)
+                                   improve_kappa=-math.inf, survival_drop=math.inf)
 
     @property
     def n_candidates(self) -> int:
@@ -126,6 +136,7 @@ class SearchHyper:
     survival_kappa: jax.Array
     trust_radius: jax.Array
     improve_kappa: jax.Array
+    survival_drop: jax.Array
 
     def beta(self, trial):
         return self.beta0 + self.beta_step * jnp.asarray(trial, jnp.float32)
@@ -194,6 +205,21 @@ def survival_bound(model: OccamModel, belief: Belief, phi, kappa):
     return jnp.clip(p, 0.0, 1.0), jnp.clip(p - kappa * s * sd, 0.0, 1.0)
 
 
+def survival_margin(model: OccamModel, belief: Belief, d_phi, hyper: SearchHyper):
+    """(N,) ``survival_drop`` plus the lower bound (``survival_kappa`` stds) of the change in P(survive) from the
+    incumbent to each candidate, for basis differences ``d_phi`` (N, B, M); >= 0 where the candidate loses at
+    most ``survival_drop``.  +inf without a survival metric or with the constraint off.
+    """
+    k = model.config.survival_metric
+    if k is None:
+        return jnp.full(d_phi.shape[:1], jnp.inf)
+    e = jnp.zeros((model.config.n_metrics,)).at[k].set(1.0)
+    d_mean, d_std = _moments(d_phi, belief, e)
+    sd = model.scalers.metric_std[k]
+    return jnp.where(hyper.survival_drop < jnp.inf, (d_mean - hyper.survival_kappa * d_std) * sd + hyper.survival_drop,
+                     jnp.inf)
+
+
 def _score(model, belief, task, latent, beta, gains_unit, hyper: SearchHyper, inc=None):
     """(score, reward mean, reward std, survival lower bound, survival mean, improvement bound), each (N,).
 
@@ -216,7 +242,7 @@ def _score_phi(model, belief, beta, phi, hyper: SearchHyper, inc=None):
 
     def bound(phi):
         d_mean, d_std = _moments(phi - phi_inc, belief, c)
-        return d_mean - hyper.improve_kappa * d_std
+        return jnp.minimum(d_mean - hyper.improve_kappa * d_std, survival_margin(model, belief, phi - phi_inc, hyper))
 
     imp = jax.lax.cond(active, bound, lambda _: inactive, phi)
     return o_mean + beta * o_std, mean, std, p_low, p, imp
@@ -246,12 +272,14 @@ def _score_chunked(model, belief, task, latent, beta, gains_unit, hyper: SearchH
 
 def incumbent(model, belief, phi_previous, known, hyper: SearchHyper):
     """The improvement constraint's incumbent among the previous gains (basis ``phi_previous`` (K, B, M)),
-    ``known`` (K,) to have run without a crash: (index (), Phi (B, M), active ()).  Active when the
-    constraint is on and one is known.  The incumbent has the highest posterior mean of the objective c . y.
+    ``known`` (K,) to have run without a crash: (index (), Phi (B, M), active ()).  Active when the improvement
+    or the survival-drop constraint is on and one is known.  The incumbent has the highest posterior mean of
+    the objective c . y.
     """
     m, _ = _moments(phi_previous, belief, objective_weights(model, hyper.survival_weight))
     i = jnp.argmax(jnp.where(known, m, -jnp.inf))
-    return i, phi_previous[i], (hyper.improve_kappa > -jnp.inf) & jnp.any(known)
+    on = (hyper.improve_kappa > -jnp.inf) | (hyper.survival_drop < jnp.inf)
+    return i, phi_previous[i], on & jnp.any(known)
 
 
 _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))

@@ -244,6 +244,29 @@ def test_chance_constraint_on_known_survival_probabilities():
     assert (1.0 - g[0]) * 0.8 >= 0.7 - 1e-6 and (1.0 - g[0]) < 0.9
 
 
+def test_survival_drop_constraint_on_known_survival_probabilities():
+    """P(survive) = 1 - g0 and reward = g0, incumbent g0 = 0.2 (P = 0.8, the only gains that survived): a
+    candidate may lose at most ``survival_drop`` of survival probability, so the best eligible gains are the
+    largest g0 <= 0.2 + drop; with the lower bound at kappa stds (std 0.2 |dP|) the limit is
+    g0 <= 0.2 + drop / 1.2.  With nothing that survived the constraint is inactive."""
+    for k in range(2):
+        g, info, pts = _known_search(jax.random.PRNGKey(k), [False, True], survival_drop=0.1)
+        np.testing.assert_allclose(g[0], pts[pts[:, 0] <= 0.3 + 1e-6, 0].max(), atol=1e-6)
+        assert not bool(info.fallback)
+    g, info, pts = _known_search(jax.random.PRNGKey(0), [False, True], survival_drop=0.05, survival_kappa=1.0,
+                                 belief=Belief(jnp.ones(2), jnp.diag(jnp.asarray([0.0, 0.04]))))
+    np.testing.assert_allclose(g[0], pts[pts[:, 0] <= 0.2 + 0.05 / 1.2 + 1e-6, 0].max(), atol=1e-6)
+    # drop 0 with a very uncertain survival: no candidate other than the incumbent itself qualifies
+    g, info, _ = _known_search(jax.random.PRNGKey(0), [False, True], survival_drop=0.0, survival_kappa=100.0,
+                               belief=Belief(jnp.ones(2), jnp.diag(jnp.asarray([0.0, 0.04]))))
+    np.testing.assert_allclose(g, [0.2, 0.5], atol=1e-6)
+    g, info, pts = _known_search(jax.random.PRNGKey(0), [False, False], survival_drop=0.0)  # inactive
+    np.testing.assert_allclose(g[0], pts[:, 0].max(), atol=1e-6)
+    with pytest.raises(ValueError, match="survival_drop"):
+        SearchConfig(survival_drop=-0.1)
+    assert SearchConfig(survival_drop=0.0).safe_mode and not SearchConfig(survival_drop=0.0).paper().safe_mode
+
+
 def test_safe_set_expansion_never_leaves_the_known_safe_region():
     """Known safe region g0 <= 0.5 (P(survive) = 1 - g0 >= 0.5), reward = g0 pulls towards its edge.
     Starting from one safe gain, the trust region + chance constraint expand towards the edge and

@@ -85,15 +85,14 @@ SAFE_GRID = (
     ("warm + improve 1", dict(improve_kappa=1.0), True),
     ("warm + improve 1 + trust 0.2 + chance 0.8, kappa 1",
      dict(improve_kappa=1.0, trust_radius=0.2, min_survival=0.8, survival_kappa=1.0), True),
-    ("drop 0, kappa 1", dict(survival_drop=0.0, survival_kappa=1.0), None),
     ("improve 1 + drop 0", dict(improve_kappa=1.0, survival_drop=0.0), None),
-    ("improve 1 + drop 0, kappa 1", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=1.0), None),
-    ("improve 1 + drop 0.02, kappa 1", dict(improve_kappa=1.0, survival_drop=0.02, survival_kappa=1.0), None),
     ("improve 1 + drop 0, kappa 2", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=2.0), None),
     ("improve 1 + drop 0, kappa 1 + chance 0.8",
      dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=1.0, min_survival=0.8), None),
-    ("warm + improve 1 + drop 0, kappa 1", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=1.0), True),
-)
+) + tuple(  # the survival-drop constraint: drop x its kappa x the improvement constraint x the warm start
+    (("warm + " if warm else "") + (f"improve {imp:g} + " if imp is not None else "") + f"drop {drop:g}, kappa {kap:g}",
+     dict(survival_drop=drop, survival_kappa=kap, **({} if imp is None else dict(improve_kappa=imp))), warm or None)
+    for warm in (False, True) for imp in (None, 0.0, 1.0) for drop in (0.0, 0.02) for kap in (0.5, 1.0, 1.5))
 
 
 def robot_stats(ep, last_k: int) -> dict:
@@ -149,7 +148,31 @@ def _adapter(model, system, search, warm: bool):
     return adapters.occam(model, search, first_gains=adapters.nominal(system).gains_unit if warm else None)
 
 
-def safe_grid(cfg, system, model, root: Path, seeds, n_val: int, only=None) -> str:
+def evaluate_models(system, models, make_adapter, params, tasks, seeds, n_trials):
+    """One evaluation per model (training seed), stacked on a leading axis: an Episode of (K, ...) arrays."""
+    eps = [evaluate(system, make_adapter(m), params, tasks, seeds, n_trials, progress=False) for m in models]
+    return jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *eps)
+
+
+def per_seed_rewards(ep, last_k: int) -> list[float]:
+    """The final reward (crash = 0) of each training seed of a stacked Episode (K, ...)."""
+    return [robot_stats(jax.tree.map(lambda x: x[k], ep), last_k)["reward"] for k in range(ep.launched.shape[0])]
+
+
+def _seed_spread(ep, last_k: int) -> dict:
+    r = np.asarray(per_seed_rewards(ep, last_k))
+    return {} if r.size < 2 else {"final reward between training seeds": f"{r.mean():.3f} ± {r.std():.3f}"}
+
+
+def _fill(rows: list[dict]) -> list[dict]:
+    """``rows`` with every key of any row, "-" where a row lacks it (one table, one column set)."""
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    return [{k: r.get(k, "-") for k in keys} for r in rows]
+
+
+def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None) -> str:
+    """The safe-mode grid on validation vehicles; with several models (training seeds) every setting's
+    numbers pool the runs of all of them."""
     params, tasks, nominal_ep = validation_vehicles(system, cfg, seeds, n_val)
     print(f"[safe] {params.shape[0]} of {n_val} validation vehicles complete the nominal initial segment")
     base = cfg.search.paper()
@@ -162,15 +185,17 @@ def safe_grid(cfg, system, model, root: Path, seeds, n_val: int, only=None) -> s
         search = dataclasses.replace(base, **over)
         warm = cfg.warm_start if warm is None else warm
         t0 = time.time()
-        ep = evaluate(system, _adapter(model, system, search, warm), params, tasks, seeds, cfg.n_trials, progress=False)
+        ep = evaluate_models(system, models, lambda m: _adapter(m, system, search, warm), params, tasks, seeds,
+                             cfg.n_trials)
         st = robot_stats(ep, cfg.last_k)
         checks.append(survival_mismatches(system, ep))
         stats.append(st)
         rows.append(dict(setting=label, min_survival=search.min_survival, survival_kappa=search.survival_kappa,
                          trust_radius=search.trust_radius, improve_kappa=search.improve_kappa,
                          survival_drop=search.survival_drop,
-                         survival_weight=search.survival_weight, warm_start=warm, **_fmt(st)))
-        print(f"[safe] {label}: {_fmt(st)} ({time.time() - t0:.0f} s)", flush=True)
+                         survival_weight=search.survival_weight, warm_start=warm, **_fmt(st),
+                         **_seed_spread(ep, cfg.last_k)))
+        print(f"[safe] {label}: {_fmt(st)} {_seed_spread(ep, cfg.last_k)} ({time.time() - t0:.0f} s)", flush=True)
     best = choose_safe(stats, nominal)
     rows.append(dict(setting="Nominal", min_survival="-", survival_kappa="-", trust_radius="-", improve_kappa="-",
                      survival_drop="-", survival_weight="-", warm_start="-", **_fmt(nominal)))
@@ -178,31 +203,36 @@ def safe_grid(cfg, system, model, root: Path, seeds, n_val: int, only=None) -> s
         r["chosen"] = "<-" if i == best else ""
     bad, total = (sum(c[j] for c in checks) for j in (0, 1))
     print(f"[safe] survival metric != 1 - crashed in {bad} of {total} alive trials")
-    md = report.write_table(rows, root / "safe_validation",
+    md = report.write_table(_fill(rows), root / "safe_validation",
                             f"{system.name}: safe mode on {params.shape[0]} validation vehicles (training box, "
-                            f"complete the nominal initial segment) x {len(seeds)} seeds; chosen: highest final "
+                            f"complete the nominal initial segment) x {len(seeds)} seeds x {len(models)} training "
+                            f"seed(s); chosen: highest final "
                             f"reward with crash % <= Nominal's + 2")
     print(md)
     return md
 
 
-def safe_test(cfg, system, model, root: Path, test_seeds, seeds) -> str:
+def safe_test(cfg, system, models, root: Path, test_seeds, seeds) -> str:
+    """The config's search (safe mode), the paper's method and Nominal on each test draw; learned rows pool
+    the runs of every model (training seed)."""
     rows = []
     for ts in test_seeds:
         params, tasks = system.test_set(cfg.test_set, jax.random.PRNGKey(ts), cfg.n_test)
-        methods = [("OCCAM (safe mode)", _adapter(model, system, cfg.search, cfg.warm_start)),
-                   ("OCCAM (paper)", _adapter(model, system, cfg.search.paper(), cfg.warm_start))]
+        searches = [("OCCAM (safe mode)", cfg.search), ("OCCAM (paper)", cfg.search.paper())]
         if cfg.search.survival_weight != 0.0:  # the paper's acquisition has no survival term
-            methods.append(("OCCAM (paper, no survival term)", _adapter(
-                model, system, dataclasses.replace(cfg.search.paper(), survival_weight=0.0), cfg.warm_start)))
-        for name, ad in (*methods, ("Nominal", adapters.nominal(system))):
+            searches.append(("OCCAM (paper, no survival term)",
+                             dataclasses.replace(cfg.search.paper(), survival_weight=0.0)))
+        runs = [(name, lambda m, s=s: _adapter(m, system, s, cfg.warm_start), models) for name, s in searches]
+        for name, make, ms in (*runs, ("Nominal", lambda m: adapters.nominal(system), models[:1])):
             t0 = time.time()
-            st = robot_stats(evaluate(system, ad, params, tasks, seeds, cfg.n_trials, progress=False), cfg.last_k)
-            rows.append(dict(test_seed=ts, method=name, **_fmt(st)))
+            ep = evaluate_models(system, ms, make, params, tasks, seeds, cfg.n_trials)
+            st = robot_stats(ep, cfg.last_k)
+            rows.append(dict(test_seed=ts, method=name, **_fmt(st), **_seed_spread(ep, cfg.last_k)))
             print(f"[safe-test] {ts} {name}: {_fmt(st)} ({time.time() - t0:.0f} s)", flush=True)
-    md = report.write_table(rows, root / "safe_test",
+    md = report.write_table(_fill(rows), root / "safe_test",
                             f"{system.name}: {cfg.test_set} test set (test seeds {list(test_seeds)}), "
-                            f"{len(seeds)} seeds; safe mode = {cfg.search}, warm start {cfg.warm_start}")
+                            f"{len(seeds)} seeds x {len(models)} training seed(s); safe mode = {cfg.search}, warm "
+                            f"start {cfg.warm_start}")
     print(md)
     return md
 
@@ -242,8 +272,10 @@ def main(argv=None) -> int:
                     help="set a system option over the config's (repeatable), e.g. backend=analytic")
     args = ap.parse_args(argv)
     cfg = get_config(args.system, protocol=args.protocol)
-    if not 1 <= args.train_seeds <= len(cfg.train_seeds):
-        ap.error(f"--train-seeds must lie in 1..{len(cfg.train_seeds)} (the config's training seeds)")
+    if args.train_seeds < 1:
+        ap.error("--train-seeds must be >= 1")
+    if args.train_seeds > len(cfg.train_seeds):  # models trained with `run train --seeds K`
+        cfg = cfg.scaled(train_seeds=tuple(range(args.train_seeds)))
     if args.warm_start:
         cfg = cfg.scaled(warm_start=True)
     if args.system_option:
@@ -252,7 +284,6 @@ def main(argv=None) -> int:
     root = Path(args.results) / (args.folder or folder)
     system = system_of(cfg)
     models = [checkpoint.load_model(model_dir(root, s, args.model)) for s in cfg.train_seeds[:args.train_seeds]]
-    model = models[0]
     warm = adapters.nominal(system).gains_unit if cfg.warm_start else None
     if args.method == "F-PACOH":
         fpacoh = baselines.baselines(cfg, system)["fpacoh"]
@@ -264,11 +295,11 @@ def main(argv=None) -> int:
     if args.safe or args.safe_test:
         seeds = list(range(100, 100 + args.seeds))
         if args.safe:
-            safe_grid(cfg, system, model, root, seeds, args.n_val,
+            safe_grid(cfg, system, models, root, seeds, args.n_val,
                       args.settings.split(";") if args.settings else None)
         if args.safe_test:
             test_seeds = [int(v) for v in args.test_seeds.split(",")] if args.test_seeds else [cfg.test_seed]
-            safe_test(cfg, system, model, root, test_seeds, list(cfg.seeds))
+            safe_test(cfg, system, models, root, test_seeds, list(cfg.seeds))
         return 0
     robot = system.is_robot
     n_val = 64 if robot else cfg.n_test  # robots: one task per vector, so more vectors

@@ -16,9 +16,9 @@ model without task features or history the basis network then evaluates them onc
 instead of once per robot (1,024 Branin robots: about 4x faster on a 2-core CPU).
 
 Safe mode (robots).  ``AdaptConfig(search=SearchConfig(min_survival=..., survival_kappa=...,
-trust_radius=..., improve_kappa=...))`` turns on the chance constraint on the predicted survival
-probability, the safe set around gains that already ran without a crash and the improvement
-constraint over the best of those gains (``occam_jax.search``); the robots' validated settings
+trust_radius=..., improve_kappa=..., survival_drop=...))`` turns on the chance constraint on the
+predicted survival probability, the safe set around gains that already ran without a crash, and the
+improvement and survival-drop constraints against the best of those gains (``occam_jax.search``); the robots' validated settings
 are the ``search`` of ``experiments/configs.py``, and ``search.paper()`` is the paper's method.
 ``info`` reports ``safe_mode``, the predicted survival of the chosen gains and whether the
 fallback (the incumbent, or the safest known gains) was used.

@@ -14,13 +14,17 @@ Writes ``<results folder>/sensitivity[_<model>].{md,csv}``.
     python -m experiments.sensitivity --system racecar --schedules=-1:-3:0,-1:-3:5   # b0:b_last[:w_s]
 
 Safe mode (robots, ``--safe``): a grid over the chance constraint (``min_survival``,
-``survival_kappa``), the safe set (``trust_radius``), the survival weight and the warm start, on
+``survival_kappa``), the improvement constraint (``improve_kappa``), the survival-drop constraint
+(``survival_drop``), the safe set (``trust_radius``), the survival weight and the warm start, on
 validation vehicles drawn from the training box that complete the nominal initial segment with the
 nominal gains.  The chosen setting is the one with the highest validation final reward among those
 whose validation crash rate is at most Nominal's + 2 percentage points (the lowest crash rate if
 none is).  Writes results/<system>/safe_validation.{md,csv}.  ``--safe-test`` then evaluates the
 config's search (the chosen safe mode), the paper's method (``SearchConfig.paper()``) and Nominal
-on the test set and on further draws (``--test-seeds``); writes safe_test.{md,csv}.
+on the test set and on further draws (``--test-seeds``); writes safe_test.{md,csv}.  With
+``--train-seeds K`` both pool the runs of the first K training seeds' models (``run train --seeds K``)
+and add the spread of the final reward between them.  ``--settings`` / ``--settings-with`` pick the
+grid's rows by label / by a text their labels contain.
 
     python -m experiments.sensitivity --system racecar --safe
     python -m experiments.sensitivity --system racecar --safe-test --test-seeds 1234,1235
@@ -187,15 +191,14 @@ def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None) -> 
         t0 = time.time()
         ep = evaluate_models(system, models, lambda m: _adapter(m, system, search, warm), params, tasks, seeds,
                              cfg.n_trials)
-        st = robot_stats(ep, cfg.last_k)
+        st, spread = robot_stats(ep, cfg.last_k), _seed_spread(ep, cfg.last_k)
         checks.append(survival_mismatches(system, ep))
         stats.append(st)
         rows.append(dict(setting=label, min_survival=search.min_survival, survival_kappa=search.survival_kappa,
                          trust_radius=search.trust_radius, improve_kappa=search.improve_kappa,
                          survival_drop=search.survival_drop,
-                         survival_weight=search.survival_weight, warm_start=warm, **_fmt(st),
-                         **_seed_spread(ep, cfg.last_k)))
-        print(f"[safe] {label}: {_fmt(st)} {_seed_spread(ep, cfg.last_k)} ({time.time() - t0:.0f} s)", flush=True)
+                         survival_weight=search.survival_weight, warm_start=warm, **_fmt(st), **spread))
+        print(f"[safe] {label}: {_fmt(st)} {spread} ({time.time() - t0:.0f} s)", flush=True)
     best = choose_safe(stats, nominal)
     rows.append(dict(setting="Nominal", min_survival="-", survival_kappa="-", trust_radius="-", improve_kappa="-",
                      survival_drop="-", survival_weight="-", warm_start="-", **_fmt(nominal)))
@@ -266,6 +269,8 @@ def main(argv=None) -> int:
                     help="the config's safe mode vs the paper's method vs Nominal on the test set(s)")
     ap.add_argument("--test-seeds", default=None, help="comma-separated test-set seeds (default: the config's)")
     ap.add_argument("--settings", default=None, help="';'-separated labels of SAFE_GRID to run (default: all)")
+    ap.add_argument("--settings-with", default=None,
+                    help="also run every SAFE_GRID setting whose label contains this text (e.g. 'drop')")
     ap.add_argument("--n-val", type=int, default=64, help="validation vehicles drawn (robots)")
     ap.add_argument("--folder", default=None, help="results sub-folder (default: the system name)")
     ap.add_argument("--system-option", action="append", default=[], metavar="NAME=VALUE", type=system_option,
@@ -295,8 +300,10 @@ def main(argv=None) -> int:
     if args.safe or args.safe_test:
         seeds = list(range(100, 100 + args.seeds))
         if args.safe:
-            safe_grid(cfg, system, models, root, seeds, args.n_val,
-                      args.settings.split(";") if args.settings else None)
+            only = args.settings.split(";") if args.settings else []
+            if args.settings_with:
+                only += [label for label, _, _ in SAFE_GRID if args.settings_with in label]
+            safe_grid(cfg, system, models, root, seeds, args.n_val, only or None)
         if args.safe_test:
             test_seeds = [int(v) for v in args.test_seeds.split(",")] if args.test_seeds else [cfg.test_seed]
             safe_test(cfg, system, models, root, test_seeds, list(cfg.seeds))

@@ -75,7 +75,7 @@ class OccamAdapter:
     """OCCAM: Kalman filter on the basis weights + uncertainty-aware search (and its ablations)."""
 
     model: OccamModel
-    hyper: SearchHyper  # traced search numbers (beta schedule, survival weight, chance constraint)
+    hyper: SearchHyper  # traced search numbers (beta schedule, survival weight, safe-mode constraints)
     # (G,) normalised gains run at trial 0 instead of searching (e.g. the nominal gains the robot
     # launched with): the first search then starts from one real observation of this robot
     first_gains: jax.Array | None = None

@@ -11,7 +11,8 @@ predicted survival probability, lower-bounded by ``survival_kappa`` posterior st
 deviations, is at least ``min_survival`` are eligible; when none is, the search falls back to
 the safest *known* gains: of the previous gains that ran without a crash, the one with the highest
 lower bound (``fallback`` in the info); with no such gains yet, the candidate with the highest lower
-bound.  :meth:`SearchConfig.paper` is the same search with the safe mode off (the paper's method).
+bound.  With the improvement or the survival-drop constraint on (below), the fallback is their
+incumbent instead.  :meth:`SearchConfig.paper` is the same search with the safe mode off (the paper's method).
 
 Improvement constraint (``improve_kappa`` finite, robots): the incumbent is the known-safe gains
 (previous gains that ran without a crash) with the highest posterior mean objective.  A candidate
@@ -45,8 +46,8 @@ then evaluates them once for the whole batch instead of once per robot; the unif
 robot's own block are scored separately for that reason.  Unbatched, the option changes nothing.
 
 The numbers that a sensitivity grid varies (``beta0``, ``beta_step``, ``survival_weight``,
-``min_survival``, ``survival_kappa``) travel as traced arrays (:class:`SearchHyper`), so one
-compiled program serves a whole grid; the sizes stay static (:class:`SearchConfig`).
+``min_survival``, ``survival_kappa``, ``trust_radius``, ``improve_kappa``, ``survival_drop``) travel as
+traced arrays (:class:`SearchHyper`), so one compiled program serves a whole grid; the sizes stay static (:class:`SearchConfig`).
 """
 from __future__ import annotations
 
@@ -150,14 +151,16 @@ class AdaptInfo(NamedTuple):
     std_reward: jax.Array  # () predicted std of r . y
     beta: jax.Array  # () uncertainty weight used
     p_survive: jax.Array  # () predicted survival probability of the chosen gains (1 without a survival metric)
-    fallback: jax.Array  # () bool: no candidate met the chance constraint
+    fallback: jax.Array  # () bool: no candidate met the safe mode's constraints
     weights: Any = None  # (B,) belief mean before the trial, for adapters that keep one
 
 
 def check_survival(model: OccamModel, cfg: SearchConfig) -> None:
     """Raise ValueError when the config values survival but the model's system has no survival metric."""
-    if (cfg.survival_weight != 0.0 or cfg.min_survival > 0.0) and model.config.survival_metric is None:
-        raise ValueError("survival_weight / min_survival need a model of a system with a survival metric")
+    if ((cfg.survival_weight != 0.0 or cfg.min_survival > 0.0 or cfg.survival_drop < math.inf)
+            and model.config.survival_metric is None):
+        raise ValueError("survival_weight / min_survival / survival_drop need a model of a system with a survival "
+                         "metric")
 
 
 def objective_weights(model: OccamModel, survival_weight):
@@ -418,8 +421,8 @@ def select(score, valid, p_low, min_survival, known_safe=None, improve=None, inc
     """Index of the best eligible candidate and whether the fallback was used.
 
     Eligible: ``valid``, ``p_low >= min_survival`` and (with ``improve`` given) ``improve >= 0``.  When no
-    candidate is eligible, the fallback is ``incumbent_index`` where that is >= 0 (the improvement
-    constraint is active), else the safest known gains: of the ``known_safe`` candidates (gains that
+    candidate is eligible, the fallback is ``incumbent_index`` where that is >= 0 (the improvement or the
+    survival-drop constraint is active), else the safest known gains: of the ``known_safe`` candidates (gains that
     already ran without a crash), the one with the highest ``p_low``; when there are none, the valid
     candidate with the highest ``p_low``.
     """

@@ -135,3 +135,20 @@ def test_first_gains_run_at_trial_zero_then_the_search_takes_over(tiny_branin):
     p = plain.observe(plain.init(ctx), g, jnp.full(1, 3.0), True, key)
     np.testing.assert_allclose(g1, plain.propose(p, ctx, key)[0])  # from trial 1 on: the plain search
     assert not np.allclose(g1, g0)
+
+
+def test_info_says_whether_the_safe_mode_is_on(tiny_branin):
+    """Every safe-mode constraint turns ``info["safe_mode"]`` on, and ``paper()`` turns it off; a survival
+    constraint on a model without a survival metric (Branin) is an error naming it."""
+    model, system = tiny_branin["model"], tiny_branin["system"]
+    g, f = _robots(system, 1, jax.random.PRNGKey(0))
+    for search in (SearchConfig(n_samples=64, n_previous=4, improve_kappa=1.0),
+                   SearchConfig(n_samples=64, n_previous=4, trust_radius=0.2)):
+        for cfg, on in ((AdaptConfig(search=search), True), (AdaptConfig(search=search.paper()), False)):
+            state = occam_jax.init_adapt_state(model, config=cfg)
+            _, _, info = occam_jax.adapt_gains(model, state, _obs(model, g[0], f[0]), jax.random.PRNGKey(1), cfg)
+            assert bool(info["safe_mode"]) == on
+    cfg = AdaptConfig(search=SearchConfig(n_samples=64, n_previous=4, survival_drop=0.0))
+    with pytest.raises(ValueError, match="survival_drop"):
+        occam_jax.adapt_gains(model, occam_jax.init_adapt_state(model, config=cfg), _obs(model, g[0], f[0]),
+                              jax.random.PRNGKey(1), cfg)

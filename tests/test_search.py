@@ -256,15 +256,67 @@ def test_survival_drop_constraint_on_known_survival_probabilities():
     g, info, pts = _known_search(jax.random.PRNGKey(0), [False, True], survival_drop=0.05, survival_kappa=1.0,
                                  belief=Belief(jnp.ones(2), jnp.diag(jnp.asarray([0.0, 0.04]))))
     np.testing.assert_allclose(g[0], pts[pts[:, 0] <= 0.2 + 0.05 / 1.2 + 1e-6, 0].max(), atol=1e-6)
-    # drop 0 with a very uncertain survival: no candidate other than the incumbent itself qualifies
+    # drop 0 with a very uncertain survival: no candidate qualifies, so the incumbent runs again
     g, info, _ = _known_search(jax.random.PRNGKey(0), [False, True], survival_drop=0.0, survival_kappa=100.0,
                                belief=Belief(jnp.ones(2), jnp.diag(jnp.asarray([0.0, 0.04]))))
     np.testing.assert_allclose(g, [0.2, 0.5], atol=1e-6)
-    g, info, pts = _known_search(jax.random.PRNGKey(0), [False, False], survival_drop=0.0)  # inactive
+    assert bool(info.fallback)
+    g, _, pts = _known_search(jax.random.PRNGKey(0), [False, False], survival_drop=0.0)  # inactive
     np.testing.assert_allclose(g[0], pts[:, 0].max(), atol=1e-6)
     with pytest.raises(ValueError, match="survival_drop"):
         SearchConfig(survival_drop=-0.1)
     assert SearchConfig(survival_drop=0.0).safe_mode and not SearchConfig(survival_drop=0.0).paper().safe_mode
+
+
+class ScaledKnownSurvival(KnownSurvival):
+    """``KnownSurvival`` with the survival metric standardised (mean 0.3, std 0.5): still P(survive) = 1 - g0."""
+
+    def __init__(self):
+        super().__init__()
+        self.scalers.metric_mean = jnp.asarray([0.0, 0.3])
+        self.scalers.metric_std = jnp.asarray([1.0, 0.5])
+
+    def phi_unit(self, g, task, latent):
+        return super().phi_unit(g, task, latent).at[:, 1, 1].set((0.7 - g[:, 0]) / 0.5)
+
+
+@jax.jit
+def _jit_scaled_search(hyper, key, belief):
+    prev = jnp.zeros((32, 2)).at[:2].set(jnp.asarray([[0.6, 0.5], [0.2, 0.5]]))
+    ok = jnp.arange(32) < 2  # both ran without a crash
+    g, info = search(ScaledKnownSurvival(), belief, jnp.zeros(0), jnp.zeros(0), prev, ok, 0.0, key, _SIZES, hyper,
+                     safe_anchors=prev, safe_ok=ok, previous_safe=ok)
+    pts, valid = candidates(key, 2, prev, ok, _SIZES, prev, ok, 1.0)  # the same candidates
+    return g, info, pts, valid
+
+
+def test_survival_drop_in_probability_units_with_the_incumbent_as_fallback():
+    """Both previous gains survived; the incumbent is the better-rewarded 0.6 (P = 0.4).  A drop of 0.1 in
+    probability admits g0 <= 0.7 (0.65 if the metric's scale were ignored); combined with the improvement
+    constraint (g0 > 0.6) the drop is what binds.  With no candidate eligible the fallback is the incumbent,
+    not the safer 0.2."""
+    certain = Belief(jnp.ones(2), jnp.zeros((2, 2)))
+
+    def run(belief=certain, **hyper):
+        g, info, pts, ok = _jit_scaled_search(dataclasses.replace(_SIZES, **hyper).hyper(), jax.random.PRNGKey(3),
+                                              belief)
+        return np.asarray(g), info, np.asarray(pts)[np.asarray(ok)]
+
+    for hyper in (dict(survival_drop=0.1), dict(survival_drop=0.1, improve_kappa=0.0)):
+        g, info, pts = run(**hyper)
+        np.testing.assert_allclose(g[0], pts[pts[:, 0] <= 0.7 + 1e-6, 0].max(), atol=1e-6)
+        assert g[0] > 0.65 + 1e-3 and not bool(info.fallback)
+        np.testing.assert_allclose(info.p_survive, 1.0 - g[0], atol=1e-5)
+    g, info, _ = run(belief=Belief(jnp.ones(2), jnp.diag(jnp.asarray([0.0, 0.04]))), survival_drop=0.0,
+                     survival_kappa=100.0)
+    np.testing.assert_allclose(g, [0.6, 0.5], atol=1e-6)
+    assert bool(info.fallback)
+
+
+def test_survival_constraints_need_a_survival_metric():
+    with pytest.raises(ValueError, match="survival_drop"):
+        check_survival(_model(survival_metric=None), SearchConfig(survival_drop=0.0))
+    check_survival(_model(survival_metric=None), SearchConfig(improve_kappa=1.0))  # needs no survival metric
 
 
 def test_safe_set_expansion_never_leaves_the_known_safe_region():

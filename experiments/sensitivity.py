@@ -215,14 +215,14 @@ def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None) -> 
     return md
 
 
-def safe_test(cfg, system, models, root: Path, test_seeds, seeds) -> str:
-    """The config's search (safe mode), the paper's method and Nominal on each test draw; learned rows pool
-    the runs of every model (training seed)."""
+def safe_test(cfg, system, models, root: Path, test_seeds, seeds, safe_only: bool = False) -> str:
+    """The config's search (safe mode), the paper's method and Nominal on each test draw (``safe_only``:
+    the safe mode and Nominal); learned rows pool the runs of every model (training seed)."""
     rows = []
     for ts in test_seeds:
         params, tasks = system.test_set(cfg.test_set, jax.random.PRNGKey(ts), cfg.n_test)
-        searches = [("OCCAM (safe mode)", cfg.search), ("OCCAM (paper)", cfg.search.paper())]
-        if cfg.search.survival_weight != 0.0:  # the paper's acquisition has no survival term
+        searches = [("OCCAM (safe mode)", cfg.search)] + ([] if safe_only else [("OCCAM (paper)", cfg.search.paper())])
+        if cfg.search.survival_weight != 0.0 and not safe_only:  # the paper's acquisition has no survival term
             searches.append(("OCCAM (paper, no survival term)",
                              dataclasses.replace(cfg.search.paper(), survival_weight=0.0)))
         runs = [(name, lambda m, s=s: _adapter(m, system, s, cfg.warm_start), models) for name, s in searches]
@@ -267,6 +267,7 @@ def main(argv=None) -> int:
     ap.add_argument("--safe", action="store_true", help="the safe-mode validation grid (robots)")
     ap.add_argument("--safe-test", action="store_true",
                     help="the config's safe mode vs the paper's method vs Nominal on the test set(s)")
+    ap.add_argument("--safe-only", action="store_true", help="--safe-test: only the safe mode and Nominal")
     ap.add_argument("--test-seeds", default=None, help="comma-separated test-set seeds (default: the config's)")
     ap.add_argument("--settings", default=None, help="';'-separated labels of SAFE_GRID to run (default: all)")
     ap.add_argument("--settings-with", default=None,
@@ -306,7 +307,7 @@ def main(argv=None) -> int:
             safe_grid(cfg, system, models, root, seeds, args.n_val, only or None)
         if args.safe_test:
             test_seeds = [int(v) for v in args.test_seeds.split(",")] if args.test_seeds else [cfg.test_seed]
-            safe_test(cfg, system, models, root, test_seeds, list(cfg.seeds))
+            safe_test(cfg, system, models, root, test_seeds, list(cfg.seeds), args.safe_only)
         return 0
     robot = system.is_robot
     n_val = 64 if robot else cfg.n_test  # robots: one task per vector, so more vectors

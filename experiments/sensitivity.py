@@ -152,20 +152,19 @@ def _adapter(model, system, search, warm: bool):
     return adapters.occam(model, search, first_gains=adapters.nominal(system).gains_unit if warm else None)
 
 
-def evaluate_models(system, models, make_adapter, params, tasks, seeds, n_trials):
-    """One evaluation per model (training seed), stacked on a leading axis: an Episode of (K, ...) arrays."""
-    eps = [evaluate(system, make_adapter(m), params, tasks, seeds, n_trials, progress=False) for m in models]
-    return jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *eps)
+def evaluate_models(system, models, make_adapter, params, tasks, seeds, n_trials) -> list:
+    """One evaluation per model (training seed): a list of Episodes (``report.pool`` joins their runs)."""
+    return [evaluate(system, make_adapter(m), params, tasks, seeds, n_trials, progress=False) for m in models]
 
 
-def per_seed_rewards(ep, last_k: int) -> list[float]:
-    """The final reward (crash = 0) of each training seed of a stacked Episode (K, ...)."""
-    return [robot_stats(jax.tree.map(lambda x: x[k], ep), last_k)["reward"] for k in range(ep.launched.shape[0])]
+def per_seed_rewards(eps: list, last_k: int) -> list[float]:
+    """The final reward (crash = 0) of each training seed's Episode."""
+    return [robot_stats(ep, last_k)["reward"] for ep in eps]
 
 
-def _seed_spread(ep, last_k: int) -> dict:
-    r = np.asarray(per_seed_rewards(ep, last_k))
-    return {} if r.size < 2 else {"final reward between training seeds": f"{r.mean():.3f} ± {r.std():.3f}"}
+def _seed_spread(eps: list, last_k: int) -> dict:
+    """The spread of the final reward between training seeds, as a table column (none for one seed)."""
+    return {} if len(eps) < 2 else {"final reward between training seeds": report.spread(per_seed_rewards(eps, last_k))}
 
 
 def _fill(rows: list[dict]) -> list[dict]:
@@ -189,9 +188,10 @@ def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None) -> 
         search = dataclasses.replace(base, **over)
         warm = cfg.warm_start if warm is None else warm
         t0 = time.time()
-        ep = evaluate_models(system, models, lambda m: _adapter(m, system, search, warm), params, tasks, seeds,
-                             cfg.n_trials)
-        st, spread = robot_stats(ep, cfg.last_k), _seed_spread(ep, cfg.last_k)
+        eps = evaluate_models(system, models, lambda m: _adapter(m, system, search, warm), params, tasks, seeds,
+                              cfg.n_trials)
+        ep = report.pool(eps)
+        st, spread = robot_stats(ep, cfg.last_k), _seed_spread(eps, cfg.last_k)
         checks.append(survival_mismatches(system, ep))
         stats.append(st)
         rows.append(dict(setting=label, min_survival=search.min_survival, survival_kappa=search.survival_kappa,
@@ -228,9 +228,9 @@ def safe_test(cfg, system, models, root: Path, test_seeds, seeds, safe_only: boo
         runs = [(name, lambda m, s=s: _adapter(m, system, s, cfg.warm_start), models) for name, s in searches]
         for name, make, ms in (*runs, ("Nominal", lambda m: adapters.nominal(system), models[:1])):
             t0 = time.time()
-            ep = evaluate_models(system, ms, make, params, tasks, seeds, cfg.n_trials)
-            st = robot_stats(ep, cfg.last_k)
-            rows.append(dict(test_seed=ts, method=name, **_fmt(st), **_seed_spread(ep, cfg.last_k)))
+            eps = evaluate_models(system, ms, make, params, tasks, seeds, cfg.n_trials)
+            st = robot_stats(report.pool(eps), cfg.last_k)
+            rows.append(dict(test_seed=ts, method=name, **_fmt(st), **_seed_spread(eps, cfg.last_k)))
             print(f"[safe-test] {ts} {name}: {_fmt(st)} ({time.time() - t0:.0f} s)", flush=True)
     md = report.write_table(_fill(rows), root / "safe_test",
                             f"{system.name}: {cfg.test_set} test set (test seeds {list(test_seeds)}), "

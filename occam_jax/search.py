@@ -192,6 +192,16 @@ def reward_moments(model: OccamModel, belief: Belief, task, latent, gains_unit):
     return _moments(phi, belief, jnp.asarray(model.config.cost_weights))
 
 
+def _survival_moments(model: OccamModel, belief: Belief, phi):
+    """Mean and std of the survival metric in probability units *without* its offset, each (N,), for the basis
+    (or basis differences) ``phi`` (N, B, M); the offset (the metric's mean) cancels in a difference."""
+    k = model.config.survival_metric
+    e = jnp.zeros((model.config.n_metrics,)).at[k].set(1.0)
+    m, s = _moments(phi, belief, e)
+    sd = model.scalers.metric_std[k]
+    return m * sd, s * sd
+
+
 def survival_bound(model: OccamModel, belief: Belief, phi, kappa):
     """(P(survive) mean, lower bound mean - kappa * std), each (N,), in probability units, clipped to [0, 1].
 
@@ -201,11 +211,9 @@ def survival_bound(model: OccamModel, belief: Belief, phi, kappa):
     n = phi.shape[0]
     if k is None:
         return jnp.ones((n,)), jnp.ones((n,))
-    e = jnp.zeros((model.config.n_metrics,)).at[k].set(1.0)
-    m, s = _moments(phi, belief, e)
-    mu, sd = model.scalers.metric_mean[k], model.scalers.metric_std[k]
-    p = m * sd + mu
-    return jnp.clip(p, 0.0, 1.0), jnp.clip(p - kappa * s * sd, 0.0, 1.0)
+    m, s = _survival_moments(model, belief, phi)
+    p = m + model.scalers.metric_mean[k]
+    return jnp.clip(p, 0.0, 1.0), jnp.clip(p - kappa * s, 0.0, 1.0)
 
 
 def survival_margin(model: OccamModel, belief: Belief, d_phi, hyper: SearchHyper):
@@ -213,13 +221,10 @@ def survival_margin(model: OccamModel, belief: Belief, d_phi, hyper: SearchHyper
     incumbent to each candidate, for basis differences ``d_phi`` (N, B, M); >= 0 where the candidate loses at
     most ``survival_drop``.  +inf without a survival metric or with the constraint off.
     """
-    k = model.config.survival_metric
-    if k is None:
+    if model.config.survival_metric is None:
         return jnp.full(d_phi.shape[:1], jnp.inf)
-    e = jnp.zeros((model.config.n_metrics,)).at[k].set(1.0)
-    d_mean, d_std = _moments(d_phi, belief, e)
-    sd = model.scalers.metric_std[k]
-    return jnp.where(hyper.survival_drop < jnp.inf, (d_mean - hyper.survival_kappa * d_std) * sd + hyper.survival_drop,
+    d_mean, d_std = _survival_moments(model, belief, d_phi)
+    return jnp.where(hyper.survival_drop < jnp.inf, d_mean - hyper.survival_kappa * d_std + hyper.survival_drop,
                      jnp.inf)
 
 

@@ -28,7 +28,6 @@ def test_every_safe_grid_setting_is_a_valid_search_and_labels_are_unique():
         assert warm in (None, True, False)
 
 
-
 def test_several_training_seeds_pool_their_runs_and_report_each_seeds_reward():
     """Two 'models' run fixed gains 0.5 and 0.3 on toy robots without crashes: each seed's final reward
     equals that of its own evaluation, and the pooled numbers cover the runs of both."""
@@ -37,6 +36,7 @@ def test_several_training_seeds_pool_their_runs_and_report_each_seeds_reward():
     import jax.numpy as jnp
     import numpy as np
 
+    from experiments.report import pool
     from experiments.sensitivity import evaluate_models, per_seed_rewards, robot_stats
     from occam_jax.adapters import NominalAdapter
     from occam_jax.evaluate import evaluate
@@ -44,12 +44,12 @@ def test_several_training_seeds_pool_their_runs_and_report_each_seeds_reward():
 
     system = dataclasses.replace(SYSTEM, crash_at=99)
     params, tasks = np.asarray([[0.45], [0.55]]), jnp.zeros((2, 0))
-    ep = evaluate_models(system, [0.5, 0.3], lambda g: NominalAdapter(jnp.asarray([g])), params, tasks, [0, 1], 4)
-    assert ep.launched.shape == (2, 2, 2)
+    eps = evaluate_models(system, [0.5, 0.3], lambda g: NominalAdapter(jnp.asarray([g])), params, tasks, [0, 1], 4)
+    assert len(eps) == 2 and pool(eps).launched.shape == (4, 2)
     alone = [robot_stats(evaluate(system, NominalAdapter(jnp.asarray([g])), params, tasks, [0, 1], 4,
                                   progress=False), 2)["reward"] for g in (0.5, 0.3)]
-    np.testing.assert_allclose(per_seed_rewards(ep, 2), alone, rtol=1e-6)
+    np.testing.assert_allclose(per_seed_rewards(eps, 2), alone, rtol=1e-6)
     assert alone[0] > alone[1]  # 0.5 is the closer to both robots' theta
-    st = robot_stats(ep, 2)
+    st = robot_stats(pool(eps), 2)
     assert st["runs"] == 8 and st["crash"] == 0.0
     np.testing.assert_allclose(st["reward"], np.mean(alone), rtol=1e-6)

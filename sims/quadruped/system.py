@@ -11,7 +11,7 @@ task = velocity command (vx, vy, wz) (3,), constant within a task.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -113,6 +113,10 @@ class QuadrupedSystem(System):
     sample_high: tuple[float, ...] = gait.SAMPLE_HIGH
     task_low: tuple[float, float, float] = (-1.0, -0.6, -1.5)
     task_high: tuple[float, float, float] = (2.0, 0.6, 1.5)
+    # None: the hand-built gait controller.  Otherwise a controller with gait.controller's interface,
+    # controller(b, command, obs, cstate, ctrl_dt=) -> (q_des (12,), cstate), called every
+    # policy_decimation physics steps, whose initial cstate is controller.init_state() (e.g. ppo.learned_controller)
+    controller: Any = None
 
     def __post_init__(self):
         if self.decimation < 1 or self.segment_steps < self.history_length:
@@ -164,7 +168,8 @@ class QuadrupedSystem(System):
             qpos=qpos,
             qvel=jnp.zeros((18,), jnp.float32),
             qacc_warmstart=jnp.zeros((18,), jnp.float32),
-            ctrl=gait.init_ctrl_state(jnp.asarray(feet), self.mpc_horizon),
+            ctrl=(gait.init_ctrl_state(jnp.asarray(feet), self.mpc_horizon) if self.controller is None
+                  else self.controller.init_state()),
             crashed=jnp.zeros((), bool),
             t=jnp.zeros((), jnp.float32),
         )
@@ -212,12 +217,16 @@ class QuadrupedSystem(System):
                 d, cs, tau_sum = carry
                 obs = gait.Obs(height=d.qpos[2], quat=d.qpos[3:7], lin_vel=d.qvel[:3], ang_vel=d.qvel[3:6],
                             q=d.qpos[7:], qd=d.qvel[6:])
-                q_des, cs = gait.controller(gains, cmd, obs, cs, ctrl_dt=self.dt * pol, tuning=tuning,
-                                         stance_ctrl=self.stance_controller, plan=False)
+                if self.controller is None:
+                    q_des, cs = gait.controller(gains, cmd, obs, cs, ctrl_dt=self.dt * pol, tuning=tuning,
+                                             stance_ctrl=self.stance_controller, plan=False)
+                else:
+                    q_des, cs = self.controller(gains, cmd, obs, cs, ctrl_dt=self.dt * pol)
                 (d, tau_sum, _), tau_norm = jax.lax.scan(sub, (d, tau_sum, q_des), None, length=pol)
                 return (d, cs, tau_sum), tau_norm
 
-            if self.stance_controller == "mpc":  # plan once per control step, then apply it at every call
+            # plan once per control step, then apply it at every call
+            if self.controller is None and self.stance_controller == "mpc":
                 obs = gait.Obs(height=d.qpos[2], quat=d.qpos[3:7], lin_vel=d.qvel[:3], ang_vel=d.qvel[3:6],
                             q=d.qpos[7:], qd=d.qvel[6:])
                 cs = gait.mpc_plan(gains, cmd, obs, cs, ctrl_dt=self.dt * pol, tuning=tuning, iters=self.mpc_iters)

@@ -137,10 +137,13 @@ def choose_safe(stats: list[dict], nominal: dict, margin: float = 2.0) -> int:
     return min(range(len(stats)), key=lambda i: (stats[i]["crash"], -stats[i]["reward"]))
 
 
-def validation_vehicles(system, cfg, seeds, n_val: int):
+def validation_vehicles(system, cfg, seeds, n_val: int, edge: float | None = None):
     """Training-box vehicles (their own seed, never the test set) that complete the nominal initial
-    segment with the nominal gains under every evaluation seed: (params, tasks, Nominal's episode on them)."""
-    params = np.asarray(system.params.sample_train(jax.random.PRNGKey(999), (n_val,)))
+    segment with the nominal gains under every evaluation seed: (params, tasks, Nominal's episode on them).
+    ``edge``: draw them in that outer fraction of the box (``ParamSpace.sample_edge``) instead of uniformly."""
+    key = jax.random.PRNGKey(999)
+    params = np.asarray(system.params.sample_train(key, (n_val,)) if edge is None
+                        else system.params.sample_edge(key, (n_val,), edge))
     tasks = jax.vmap(system.sample_task)(jax.random.split(jax.random.PRNGKey(998), n_val))
     ep = evaluate(system, adapters.nominal(system), params, tasks, seeds, cfg.n_trials, progress=False)
     keep = np.asarray(ep.launched).all(1)
@@ -173,10 +176,10 @@ def _fill(rows: list[dict]) -> list[dict]:
     return [{k: r.get(k, "-") for k in keys} for r in rows]
 
 
-def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None) -> str:
-    """The safe-mode grid on validation vehicles; with several models (training seeds) every setting's
-    numbers pool the runs of all of them."""
-    params, tasks, nominal_ep = validation_vehicles(system, cfg, seeds, n_val)
+def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None, edge: float | None = None) -> str:
+    """The safe-mode grid on validation vehicles (``edge``: near the training box's faces); with several
+    models (training seeds) every setting's numbers pool the runs of all of them."""
+    params, tasks, nominal_ep = validation_vehicles(system, cfg, seeds, n_val, edge)
     print(f"[safe] {params.shape[0]} of {n_val} validation vehicles complete the nominal initial segment")
     base = cfg.search.paper()
     nominal = robot_stats(nominal_ep, cfg.last_k)
@@ -206,8 +209,9 @@ def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None) -> 
         r["chosen"] = "<-" if i == best else ""
     bad, total = (sum(c[j] for c in checks) for j in (0, 1))
     print(f"[safe] survival metric != 1 - crashed in {bad} of {total} alive trials")
-    md = report.write_table(_fill(rows), root / "safe_validation",
-                            f"{system.name}: safe mode on {params.shape[0]} validation vehicles (training box, "
+    where = "training box" if edge is None else f"training box, outer {edge:g} of every range"
+    md = report.write_table(_fill(rows), root / ("safe_validation" if edge is None else "safe_validation_edge"),
+                            f"{system.name}: safe mode on {params.shape[0]} validation vehicles ({where}, "
                             f"complete the nominal initial segment) x {len(seeds)} seeds x {len(models)} training "
                             f"seed(s); chosen: highest final "
                             f"reward with crash % <= Nominal's + 2")
@@ -273,6 +277,9 @@ def main(argv=None) -> int:
     ap.add_argument("--settings-with", default=None,
                     help="also run every SAFE_GRID setting whose label contains this text (e.g. 'drop')")
     ap.add_argument("--n-val", type=int, default=64, help="validation vehicles drawn (robots)")
+    ap.add_argument("--val-edge", type=float, default=None, metavar="F",
+                    help="--safe: draw the validation vehicles in the outer fraction F of every training range "
+                         "(ParamSpace.sample_edge; writes safe_validation_edge.*) instead of uniformly")
     ap.add_argument("--folder", default=None, help="results sub-folder (default: the system name)")
     ap.add_argument("--system-option", action="append", default=[], metavar="NAME=VALUE", type=system_option,
                     help="set a system option over the config's (repeatable), e.g. backend=analytic")
@@ -304,7 +311,7 @@ def main(argv=None) -> int:
             only = args.settings.split(";") if args.settings else []
             if args.settings_with:
                 only += [label for label, _, _ in SAFE_GRID if args.settings_with in label]
-            safe_grid(cfg, system, models, root, seeds, args.n_val, only or None)
+            safe_grid(cfg, system, models, root, seeds, args.n_val, only or None, args.val_edge)
         if args.safe_test:
             test_seeds = [int(v) for v in args.test_seeds.split(",")] if args.test_seeds else [cfg.test_seed]
             safe_test(cfg, system, models, root, test_seeds, list(cfg.seeds), args.safe_only)

@@ -143,6 +143,17 @@ class ParamSpace:
     def sample_train(self, key, shape=()) -> jax.Array:
         return self.train.sample(key, shape)
 
+    def sample_edge(self, key, shape=(), fraction: float = 0.2) -> jax.Array:
+        """Training-box draws near its faces, as ``sample_ood``'s draws lie beyond them: every
+        dimension in the outer ``fraction`` of its training range, on a random side."""
+        if not 0.0 < fraction <= 0.5:
+            raise ValueError(f"sample_edge needs 0 < fraction <= 0.5, got {fraction}")
+        lo, hi = self.train.arrays()
+        k_side, k_u = jax.random.split(key)
+        upper = jax.random.bernoulli(k_side, 0.5, shape + (self.dim,))
+        depth = fraction * jax.random.uniform(k_u, shape + (self.dim,)) * (hi - lo)
+        return jnp.where(upper, hi - depth, lo + depth)
+
     def sample_ood(self, key, shape=(), joint_side: bool = False) -> jax.Array:
         t_lo, t_hi = self.train.arrays()
         f_lo, f_hi = self.full.arrays()

@@ -29,3 +29,19 @@ def test_a_system_without_a_survival_metric_keeps_its_metrics():
     seg = plain.make_segment(jnp.asarray([0.5, 2.0]), None, 0, True)
     np.testing.assert_array_equal(np.asarray(seg.metrics), [0.5, 2.0])
     assert bool(seg.crashed) and not plain.is_robot
+
+
+def test_edge_draws_lie_in_the_outer_fraction_of_every_training_range_on_both_sides():
+    from occam_jax.system import Box, ParamSpace
+
+    space = ParamSpace(("a", "b"), train=Box((1.0, -2.0), (3.0, 2.0)), full=Box((0.0, -4.0), (4.0, 4.0)))
+    p = np.asarray(space.sample_edge(jax.random.PRNGKey(0), (4000,), fraction=0.1))
+    lo, hi = np.array([1.0, -2.0]), np.array([3.0, 2.0])
+    depth = np.minimum(p - lo, hi - p) / (hi - lo)  # distance to the nearer face, in range units
+    assert space.train.contains(p).all()
+    assert depth.max() <= 0.1 + 1e-6
+    near_upper = (hi - p) < (p - lo)
+    assert 0.45 < near_upper.mean() < 0.55  # both faces of every dimension
+    assert abs(depth.mean() - 0.05) < 0.005  # uniform in the outer tenth
+    with np.testing.assert_raises(ValueError):
+        space.sample_edge(jax.random.PRNGKey(0), (2,), fraction=0.7)

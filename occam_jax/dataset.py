@@ -65,9 +65,11 @@ RECIPE = 2  # version of the point recipe and key scheme; part of the fingerprin
 
 # -- fingerprints ---------------------------------------------------------------------------
 def system_spec(system: System) -> dict:
-    """Name and every option of a system, as plain JSON values."""
-    fields = {f.name: getattr(system, f.name) for f in dataclasses.fields(system)} if dataclasses.is_dataclass(
-        system) else dict(vars(system))
+    """Name and every option of a system, as plain JSON values (a dataclass field whose metadata sets
+    ``omit_if_none`` is left out while None, so adding such an option keeps old fingerprints)."""
+    fields = {f.name: getattr(system, f.name) for f in dataclasses.fields(system)
+              if not (f.metadata.get("omit_if_none") and getattr(system, f.name) is None)
+              } if dataclasses.is_dataclass(system) else dict(vars(system))
     return json.loads(json.dumps(fields, sort_keys=True, default=repr))
 
 

@@ -115,8 +115,10 @@ class QuadrupedSystem(System):
     task_high: tuple[float, float, float] = (2.0, 0.6, 1.5)
     # None: the hand-built gait controller.  Otherwise a controller with gait.controller's interface,
     # controller(b, command, obs, cstate, ctrl_dt=) -> (q_des (12,), cstate), called every
-    # policy_decimation physics steps, whose initial cstate is controller.init_state() (e.g. ppo.learned_controller)
-    controller: Any = None
+    # policy_decimation physics steps, whose initial cstate is controller.init_state() (e.g.
+    # ppo.LearnedController); tuning, stance_controller and mpc_* then do not apply.  Left out of the
+    # repr and the dataset spec while None, so the default system's fingerprints stay as they were.
+    controller: Any = dataclasses.field(default=None, metadata={"omit_if_none": True})
 
     def __post_init__(self):
         if self.decimation < 1 or self.segment_steps < self.history_length:
@@ -127,6 +129,11 @@ class QuadrupedSystem(System):
             raise ValueError(f"stance_controller must be one of {gait.STANCE_CONTROLLERS}")
         if not self.gains.contains([self.sample_low, self.sample_high], atol=1e-6).all():
             raise ValueError("the behaviour sampling box must lie inside the gain box")
+
+    def __repr__(self) -> str:
+        shown = (f for f in dataclasses.fields(self)
+                 if f.repr and not (f.metadata.get("omit_if_none") and getattr(self, f.name) is None))
+        return f"{type(self).__qualname__}({', '.join(f'{f.name}={getattr(self, f.name)!r}' for f in shown)})"
 
     @property
     def ctrl_dt(self) -> float:
@@ -189,8 +196,13 @@ class QuadrupedSystem(System):
         steps is charged the worst case (every joint at its torque limit), so a fallen robot
         never looks like an effortless one to the model.  ``tuning`` overrides the
         controller's inner-loop constants ``self.tuning`` (it may be traced, e.g. for sweeps).
+        With a learned ``self.controller`` the hand-built controller's settings (``tuning``,
+        ``stance_controller``, ``mpc_*``) do not apply, and passing a ``tuning`` is a ValueError.
         """
         del key  # deterministic
+        if tuning is not None and self.controller is not None:
+            raise ValueError("tuning sets the hand-built gait controller's constants; this system runs a learned "
+                             "controller, which has none")
         params = jnp.asarray(params, jnp.float32)
         lo, hi = self.gains.arrays()
         gains = jnp.clip(jnp.asarray(gains, jnp.float32), lo, hi)

@@ -159,6 +159,7 @@ class Tuning(NamedTuple):
     m_vxy: float = mpc.MPCWeights._field_defaults["w_vxy"]
     m_vz: float = mpc.MPCWeights._field_defaults["w_vz"]
     m_alpha: float = mpc.MPCWeights._field_defaults["alpha"]
+    m_rock: float = 0.75  # MPC roll/pitch reference: this fraction of mpc.rocking_reference (0 = level)
     m_inertia: float = 1.0  # scale of the model's composite inertia (mpc.srb_inertia)
     swing_level: float = 0.5  # fraction of the trunk tilt the MPC controller's swing heights correct
     mpc_accel: float = 3.0  # m/s^2, rate limit of the linear velocity command (MPC)
@@ -216,7 +217,7 @@ def mpc_plan(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float = 0
                      touchdown=nom_xy + 0.5 * u * (DURATION / freq), v_cmd=v_cmd, wz_cmd=wz_cmd,
                      h_des=BASE_HEIGHT + b[0], offset=cstate.v_int)
     prob = mpc.build_problem(inp, tn.mpc_weights(), go1.TOTAL_MASS, tn.m_inertia * mpc.srb_inertia(), tn.mu_assumed,
-                           n=cstate.lam.shape[0], duration=DURATION)
+                           n=cstate.lam.shape[0], duration=DURATION, rock=tn.m_rock)
     sol = mpc.solve(prob, lam0=cstate.lam, iters=iters)
     f_plan = jnp.einsum("ij,skj->ski", Rz, sol.forces)  # heading -> world
     return cstate._replace(f_plan=f_plan, c_plan=stance, lam=sol.lam)

@@ -17,7 +17,9 @@ that depend only on dt and the weights; the forces enter through the per-step ma
 to accelerations.  Each force is written in the edges of its friction pyramid,
 f = E lam, lam >= 0 (E's columns (+-mu, 0, 1), (0, +-mu, 1)), so the pyramid and f_z >= 0 hold
 by construction and the QP has box constraints only; feet out of contact at a step have no
-columns (their lam stay 0).  Cost: the state cost plus alpha ||lam||^2.
+columns (their lam stay 0).  Cost: the state cost plus alpha ||lam||^2.  The roll/pitch
+reference is a fraction of the trunk's free rocking on the gait's support line
+(:func:`rocking_reference`; zero for trot and pronk).
 """
 from __future__ import annotations
 
@@ -42,7 +44,7 @@ class MPCWeights(NamedTuple):
     w_yaw: float = 20.0  # yaw (rad) relative to the integrated command
     w_xy: float = 3.0  # horizontal position (m) relative to the integrated command
     w_z: float = 50.0  # height (m)
-    w_wxy: float = 0.2  # roll/pitch rate (rad/s)
+    w_wxy: float = 0.03  # roll/pitch rate (rad/s)
     w_wz: float = 1.0  # yaw rate
     w_vxy: float = 0.2  # horizontal velocity (m/s)
     w_vz: float = 0.1  # vertical velocity
@@ -157,15 +159,42 @@ class MPCInput(NamedTuple):
     offset: jax.Array  # (3,) integrated tracking error: desired minus actual x, y, yaw
 
 
+def periodic_integrals(a, dt):
+    """Velocities and positions (each (N, d)) at the step ends of a double integrator driven by the
+    piecewise-constant accelerations ``a`` (N, d) over one period of N steps of ``dt`` (the mean
+    acceleration removed), each shifted to zero mean: the periodic solution."""
+    a = a - a.mean(0)
+    v = dt * jnp.cumsum(a, axis=0)
+    v = v - v.mean(0)
+    p = dt * jnp.cumsum(v - 0.5 * dt * a, axis=0)
+    return v, p - p.mean(0)
+
+
+def rocking_reference(r, contact, mass, inv_i, psi, dt):
+    """Periodic roll/pitch rocking of the trunk on the gait's contact schedule (one cycle of N
+    steps): the model's angular accelerations when the weight, shared equally by the feet in
+    contact (r (N, 4, 3) relative to the trunk, contact (N, 4)), pushes straight up; zero for a
+    support line through the trunk (trot's diagonals, pronk's four feet).  Returns their periodic
+    integrals ((N, 2) rates, (N, 2) angles) at the step ends."""
+    c = contact.astype(jnp.float32)
+    share = c / jnp.maximum(c.sum(1, keepdims=True), 1.0)  # weight share of each foot
+    moment = jnp.sum(share[..., None] * jnp.cross(r, jnp.array([0.0, 0.0, mass * 9.81])), axis=1)
+    ang = jax.vmap(lambda m_k, p_k: (inv_i @ rot_z(p_k).T @ m_k)[:2])(moment, psi)
+    return periodic_integrals(ang, dt)
+
+
 def build_problem(inp: MPCInput, weights: MPCWeights, mass: float, inertia, mu, n: int = HORIZON,
-                  duration: float = 0.5) -> MPCProblem:
+                  duration: float = 0.5, rock=0.0) -> MPCProblem:
+    """The condensed QP for ``inp``; its roll/pitch reference is ``rock`` x :func:`rocking_reference`
+    (0 = a level trunk)."""
     dt = 1.0 / (inp.freq * n)
     k = jnp.arange(n, dtype=jnp.float32)
     t_mid = (k + 0.5) * dt  # step midpoints (contact schedule, foot positions)
     t_end = (k + 1.0) * dt  # state times k = 1..n
     # contact schedule: the current flags for step 0, the gait clock after that
     ph_k = jnp.mod(inp.phase[None, :] + (k[:, None] + 0.5) / n, 1.0)
-    contact = (ph_k < duration).at[0].set(inp.stance)  # (N, 4)
+    schedule = ph_k < duration
+    contact = schedule.at[0].set(inp.stance)  # (N, 4)
     # foot positions relative to the predicted trunk position
     t_lo = (duration - inp.phase) / inp.freq  # lift-off time of a foot in stance now
     t_td = (1.0 - inp.phase) / inp.freq  # next touchdown time
@@ -202,9 +231,12 @@ def build_problem(inp: MPCInput, weights: MPCWeights, mass: float, inertia, mu, 
     pc_end = jax.vmap(lambda t: arc_displacement(inp.v_cmd, inp.wz_cmd, t))(t_end)
     vc_end = jax.vmap(lambda t: rot_z(inp.wz_cmd * t)[:2, :2] @ inp.v_cmd)(t_end)
     zeros = jnp.zeros((n,))
+    w_rk, th_rk = rocking_reference(r, schedule, mass, inv_i, psi, dt)
     p_ref = jnp.stack([inp.offset[0] + pc_end[:, 0], inp.offset[1] + pc_end[:, 1],
-                       jnp.full((n,), inp.h_des - inp.height), zeros, zeros, inp.offset[2] + inp.wz_cmd * t_end], axis=1)
-    v_ref = jnp.stack([vc_end[:, 0], vc_end[:, 1], zeros, zeros, zeros, jnp.full((n,), inp.wz_cmd)], axis=1)
+                       jnp.full((n,), inp.h_des - inp.height), rock * th_rk[:, 0], rock * th_rk[:, 1],
+                       inp.offset[2] + inp.wz_cmd * t_end], axis=1)
+    v_ref = jnp.stack([vc_end[:, 0], vc_end[:, 1], zeros, rock * w_rk[:, 0], rock * w_rk[:, 1],
+                       jnp.full((n,), inp.wz_cmd)], axis=1)
     g = 2.0 * (wv[None, :] * dt * (g1.T @ (v_free - v_ref)) + wp[None, :] * dt**2 * (g2.T @ (p_free - p_ref)))
     return MPCProblem(me=me, hw=hw, g=g, alpha=jnp.asarray(w.alpha, jnp.float32), edges=E, dt=dt,
                       p_err=p_free - p_ref, v_err=v_free - v_ref)

@@ -170,10 +170,9 @@ def test_every_gait_walks(batch, gait):
     assert vx > 0.1 and abs(vy) < 0.2, (GAIT_NAMES[gait], vx, vy)
 
 
-@pytest.mark.parametrize("gait", [0, 1, 3, 4])
+@pytest.mark.parametrize("gait", [0, 1, 2, 3, 4])
 def test_gait_tracks_forward_speed(batch, gait):
-    # pronk, trot, pace and gallop track 0.5 m/s within 0.2 m/s after the first second (bound
-    # walks but lags: NOTES.md)
+    # every gait tracks 0.5 m/s within 0.2 m/s after the first second
     _, log, _ = batch
     k = GAIT_ROW[gait]
     assert abs(log.row[k, 50:, 0].mean() - 0.5) < 0.2, GAIT_NAMES[gait]
@@ -211,12 +210,7 @@ def test_vmap_equals_single_call(sysm, batch):
 # test command with speed <= 1 m/s (trot also (2, 0, 0) and (1, 0, 2)): no fall, mean forward speed
 # after the first second within 0.15 m/s of the command.  Cases that do not meet it yet (NOTES.md's
 # walking table) are expected failures.
-KNOWN_MISSES = {("pronk", (0.75, 0.0, 0.3)), ("pronk", (1.0, 0.0, 0.0)), ("pronk", (0.0, 0.5, 0.0)),
-                ("trot", (2.0, 0.0, 0.0)), ("trot", (1.0, 0.0, 2.0)),
-                ("bound", (0.2, 0.2, 0.0)), ("bound", (0.5, 0.0, 0.0)), ("bound", (0.75, 0.0, 0.3)),
-                ("bound", (1.0, 0.0, 0.0)), ("bound", (0.2, 0.0, 1.0)), ("bound", (0.0, 0.5, 0.0)),
-                ("pace", (0.5, 0.0, 0.0)), ("pace", (0.75, 0.0, 0.3)), ("pace", (1.0, 0.0, 0.0)),
-                ("gallop", (1.0, 0.0, 0.0)), ("gallop", (0.0, 0.5, 0.0))}
+KNOWN_MISSES = {("pronk", (1.0, 0.0, 0.0)), ("pronk", (0.0, 0.5, 0.0)), ("trot", (2.0, 0.0, 0.0))}
 CASES = [(GAIT_NAMES[g], tuple(float(x) for x in c)) for g, c in gait_cases()]
 
 

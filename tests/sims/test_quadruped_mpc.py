@@ -148,6 +148,34 @@ def test_plan_corrects_attitude_in_the_right_direction():
     assert tau[0] < -0.02 and tau[1] < -0.02
 
 
+def test_rocking_reference_of_pace_is_the_free_rocking_about_its_support_line():
+    # pace at rest, right feet (y = -0.1375) just touched down: with the weight on that line the
+    # trunk's roll acceleration is -m g d / I_xx for the half cycle h, then +m g d / I_xx on the
+    # left line; the periodic rocking is the parabola (alpha / 2) tau (tau - h) (right side down,
+    # the same shape mirrored on the left line), its rate alpha (tau - h / 2); trot's diagonals
+    # pass under the trunk and need none
+    def reference_change(gait):
+        ph = np.asarray(foot_phases(jnp.float32(0.0), jnp.asarray(GAITS[gait])))
+        probs = [mpc.build_problem(_input(ph < DURATION, ph), Tuning().mpc_weights(), go1.TOTAL_MASS,
+                                   mpc.srb_inertia(), 0.5, rock=rock) for rock in (0.0, 1.0)]
+        return [np.asarray(probs[0].p_err - probs[1].p_err), np.asarray(probs[0].v_err - probs[1].v_err)]
+
+    dp, dv = reference_change(3)
+    n = dp.shape[0]
+    dt, h = 1.0 / (3.0 * n), 0.5 / 3.0
+    tau = dt * np.arange(1, n + 1)
+    alpha = -go1.TOTAL_MASS * 9.81 * 0.1375 / mpc.srb_inertia()[0, 0]
+    first = tau <= h + 1e-6
+    u = np.where(first, tau, tau - h)
+    sign = np.where(first, 1.0, -1.0)
+    np.testing.assert_allclose(dp[:, 3], sign * 0.5 * alpha * u * (u - h), atol=0.01 * abs(alpha) * h**2)
+    np.testing.assert_allclose(dv[:, 3], sign * alpha * (u - h / 2), atol=0.01 * abs(alpha) * h)
+    assert dp[1, 3] > 0.3  # about 0.4 rad: the level trunk on a two-foot line is far from free
+    assert np.abs(dp[:, [0, 1, 2, 5]]).max() == 0 and np.abs(dp[:, 4]).max() < 0.01 * np.abs(dp[:, 3]).max()
+    dp, dv = reference_change(1)
+    assert np.abs(dp).max() < 1e-6 and np.abs(dv).max() < 1e-5
+
+
 # --------------------------------------------------------------------------- the gait clock
 @pytest.mark.parametrize("gi", range(len(GAITS)))
 def test_contact_schedule_matches_phase_offsets(gi):

@@ -37,7 +37,6 @@ Arrays (``N`` tasks, ``B`` points):
 """
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
@@ -51,7 +50,7 @@ from jax.sharding import PartitionSpec
 
 from occam_jax import distributed
 from occam_jax.sharding import AXIS, batch_mesh, map_sharded, padded_size
-from occam_jax.system import System
+from occam_jax.system import System, option_fields
 
 try:  # one stale-output error type for every stage, where the checkpoint module defines it
     from occam_jax.checkpoint import StaleOutputError
@@ -65,12 +64,8 @@ RECIPE = 2  # version of the point recipe and key scheme; part of the fingerprin
 
 # -- fingerprints ---------------------------------------------------------------------------
 def system_spec(system: System) -> dict:
-    """Name and every option of a system, as plain JSON values (a dataclass field whose metadata sets
-    ``omit_if_none`` is left out while None, so adding such an option keeps old fingerprints)."""
-    fields = {f.name: getattr(system, f.name) for f in dataclasses.fields(system)
-              if not (f.metadata.get("omit_if_none") and getattr(system, f.name) is None)
-              } if dataclasses.is_dataclass(system) else dict(vars(system))
-    return json.loads(json.dumps(fields, sort_keys=True, default=repr))
+    """Every option of a system (:func:`~occam_jax.system.option_fields`), as plain JSON values."""
+    return json.loads(json.dumps(option_fields(system), sort_keys=True, default=repr))
 
 
 def spec(system: System, n_tasks: int, points_per_task: int, seed: int) -> dict:

@@ -107,6 +107,16 @@ def named(record_type, theta):
     return record_type(*(theta[..., i] for i in range(len(fields))))
 
 
+def option_fields(system) -> dict:
+    """A system's options, name -> value: its dataclass fields, less those whose metadata sets
+    ``omit_if_none`` while they are None (so adding such an option keeps old fingerprints and reprs);
+    ``vars`` for a system that is not a dataclass."""
+    if not dataclasses.is_dataclass(system):
+        return dict(vars(system))
+    return {f.name: getattr(system, f.name) for f in dataclasses.fields(system)
+            if not (f.metadata.get("omit_if_none") and getattr(system, f.name) is None)}
+
+
 def stacked(record) -> jax.Array:
     """Inverse of :func:`named`: a parameter NamedTuple of (...) arrays -> (..., P)."""
     return jnp.stack([jnp.asarray(v) for v in record], -1)

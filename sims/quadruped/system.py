@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from occam_jax.system import Box, Context, ParamSpace, Segment, System, named
+from occam_jax.system import Box, Context, ParamSpace, Segment, System, named, option_fields
 
 from . import gait, go1
 
@@ -131,9 +131,8 @@ class QuadrupedSystem(System):
             raise ValueError("the behaviour sampling box must lie inside the gain box")
 
     def __repr__(self) -> str:
-        shown = (f for f in dataclasses.fields(self)
-                 if f.repr and not (f.metadata.get("omit_if_none") and getattr(self, f.name) is None))
-        return f"{type(self).__qualname__}({', '.join(f'{f.name}={getattr(self, f.name)!r}' for f in shown)})"
+        shown = option_fields(self)
+        return f"{type(self).__qualname__}({', '.join(f'{k}={v!r}' for k, v in shown.items())})"
 
     @property
     def ctrl_dt(self) -> float:

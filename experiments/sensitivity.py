@@ -110,7 +110,7 @@ def robot_stats(ep, last_k: int) -> dict:
     fb = ep.fallback.reshape(-1, T)[launched][alive]
     return dict(reward=float(r.mean()), reward_std=float(r.std()), crash=float(100 * crashed.mean()),
                 survivors=float(surv.mean()) if surv.size else float("nan"),
-                fallback=float(100 * fb.mean()) if fb.size else 0.0, runs=int(launched.sum()))
+                fallback=float(100 * fb.mean()) if fb.size else 0.0, runs=int(launched.sum()), crashed_runs=crashed)
 
 
 def survival_mismatches(system, ep) -> tuple[int, int]:
@@ -128,13 +128,29 @@ def _fmt(st: dict) -> dict:
             "runs": st["runs"]}
 
 
-def choose_safe(stats: list[dict], nominal: dict, margin: float = 2.0) -> int:
-    """Index of the highest final reward among settings with crash % <= Nominal's + ``margin``
-    (the lowest crash % when none is)."""
-    ok = [i for i, st in enumerate(stats) if st["crash"] <= nominal["crash"] + margin]
+def crash_excess(st: dict, nominal: dict) -> tuple[float, float]:
+    """A setting's crash rate minus Nominal's, in points, and its standard error, from paired runs:
+    run i of every training seed pairs with Nominal's run i (same vehicle, task and evaluation seed)."""
+    nom = np.asarray(nominal["crashed_runs"], np.float64)
+    runs = np.asarray(st["crashed_runs"], np.float64)
+    if runs.size % nom.size:
+        raise ValueError(f"{runs.size} runs do not pair with Nominal's {nom.size}")
+    d = runs - np.tile(nom, runs.size // nom.size)
+    se = d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else 0.0
+    return float(100 * d.mean()), float(100 * se)
+
+
+def choose_safe(stats: list[dict], nominal: dict, margin: float = 2.0, z: float = 1.0) -> int:
+    """Index of the highest final reward among settings whose paired crash excess over Nominal, plus
+    ``z`` standard errors, is at most ``margin`` points (the lowest such bound when none is).
+
+    The bound asks the validation runs to show the margin with room for their own noise: a setting
+    only just inside the margin on one draw of vehicles is often outside it on another."""
+    bound = [excess + z * se for excess, se in (crash_excess(st, nominal) for st in stats)]
+    ok = [i for i in range(len(stats)) if bound[i] <= margin]
     if ok:
         return max(ok, key=lambda i: stats[i]["reward"])
-    return min(range(len(stats)), key=lambda i: (stats[i]["crash"], -stats[i]["reward"]))
+    return min(range(len(stats)), key=lambda i: (bound[i], -stats[i]["reward"]))
 
 
 def validation_vehicles(system, cfg, seeds, n_val: int, edge: float | None = None):
@@ -200,8 +216,11 @@ def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None, edg
         rows.append(dict(setting=label, min_survival=search.min_survival, survival_kappa=search.survival_kappa,
                          trust_radius=search.trust_radius, improve_kappa=search.improve_kappa,
                          survival_drop=search.survival_drop,
-                         survival_weight=search.survival_weight, warm_start=warm, **_fmt(st), **spread))
-        print(f"[safe] {label}: {_fmt(st)} {spread} ({time.time() - t0:.0f} s)", flush=True)
+                         survival_weight=search.survival_weight, warm_start=warm, **_fmt(st),
+                         **{"crash excess over Nominal (points ± SE)": "{:+.1f} ± {:.1f}".format(*crash_excess(st, nominal))},
+                         **spread))
+        print(f"[safe] {label}: {_fmt(st)} excess {crash_excess(st, nominal)} {spread} ({time.time() - t0:.0f} s)",
+              flush=True)
     best = choose_safe(stats, nominal)
     rows.append(dict(setting="Nominal", min_survival="-", survival_kappa="-", trust_radius="-", improve_kappa="-",
                      survival_drop="-", survival_weight="-", warm_start="-", **_fmt(nominal)))
@@ -213,8 +232,8 @@ def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None, edg
     md = report.write_table(_fill(rows), root / ("safe_validation" if edge is None else "safe_validation_edge"),
                             f"{system.name}: safe mode on {params.shape[0]} validation vehicles ({where}, "
                             f"complete the nominal initial segment) x {len(seeds)} seeds x {len(models)} training "
-                            f"seed(s); chosen: highest final "
-                            f"reward with crash % <= Nominal's + 2")
+                            f"seed(s); chosen: highest final reward whose paired crash excess over Nominal "
+                            f"+ 1 SE <= 2 points")
     print(md)
     return md
 

@@ -1,16 +1,42 @@
 """The safe-mode selection rule and the schedule helper of the sensitivity grids."""
 from experiments.configs import linear_beta
-from experiments.sensitivity import SAFE_GRID, choose_safe
+from experiments.sensitivity import SAFE_GRID, choose_safe, crash_excess
 from occam_jax.search import SearchConfig
 
 
-def test_choose_safe_takes_the_best_reward_within_nominals_crash_rate_plus_two_points():
-    nominal = dict(reward=0.5, crash=10.0)
-    stats = [dict(reward=2.0, crash=12.5), dict(reward=0.9, crash=12.0), dict(reward=0.7, crash=3.0)]
-    assert choose_safe(stats, nominal) == 1  # 12.5 % is over the margin, 12.0 % is inside it
-    # none within the margin: the lowest crash rate, ties broken by the reward
-    stats = [dict(reward=2.0, crash=30.0), dict(reward=0.4, crash=20.0), dict(reward=0.6, crash=20.0)]
+def _runs(crashes: int, first: bool = True, n: int = 400):
+    """A stats entry's per-run crash flags: ``crashes`` of ``n`` runs crashed, the first or the last ones."""
+    import numpy as np
+    c = np.zeros(n, bool)
+    c[slice(0, crashes) if first else slice(n - crashes, n)] = True
+    return c
+
+
+def test_choose_safe_takes_the_best_reward_whose_paired_crash_excess_bound_is_within_two_points():
+    nominal = dict(reward=0.5, crashed_runs=_runs(40))  # 10 % of 400 runs
+    # 12 more robots crash: excess 3 points -> out; 40 other robots crash instead of Nominal's: excess 0
+    # but 80 discordant pairs give an SE of 2.24 points -> out, although its crash rate equals Nominal's;
+    # 4 more robots crash: excess 1 point, SE 0.5 -> bound 1.5, eligible
+    stats = [dict(reward=2.0, crashed_runs=_runs(52)), dict(reward=1.5, crashed_runs=_runs(40, first=False)),
+             dict(reward=0.9, crashed_runs=_runs(44)), dict(reward=0.7, crashed_runs=_runs(12))]
     assert choose_safe(stats, nominal) == 2
+    assert choose_safe(stats, nominal, z=0.0) == 1  # without the noise allowance the discordant one qualifies
+    # none within the margin: the lowest bound, ties broken by the reward
+    stats = [dict(reward=2.0, crashed_runs=_runs(160)), dict(reward=0.4, crashed_runs=_runs(120)),
+             dict(reward=0.6, crashed_runs=_runs(120))]
+    assert choose_safe(stats, nominal) == 2
+
+
+def test_crash_excess_pairs_every_training_seed_with_nominals_runs():
+    import numpy as np
+    nominal = dict(crashed_runs=np.array([1, 0, 0, 0], bool))
+    st = dict(crashed_runs=np.array([1, 1, 0, 0, 0, 0, 0, 0], bool))  # two seeds: seed 0 adds robot 1
+    excess, se = crash_excess(st, nominal)
+    d = np.array([0, 1, 0, 0, -1, 0, 0, 0], float)
+    assert np.isclose(excess, 0.0) and np.isclose(se, 100 * d.std(ddof=1) / np.sqrt(8))
+    import pytest
+    with pytest.raises(ValueError, match="pair"):
+        crash_excess(dict(crashed_runs=np.zeros(6, bool)), nominal)
 
 
 def test_linear_beta_reaches_beta_last_at_the_last_trial():

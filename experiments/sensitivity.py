@@ -153,14 +153,24 @@ def choose_safe(stats: list[dict], nominal: dict, margin: float = 2.0, z: float 
     return min(range(len(stats)), key=lambda i: (bound[i], -stats[i]["reward"]))
 
 
+VALIDATION_SEEDS = (999, 998)  # parameters, tasks: the validation draws' own keys, never the test set's
+
+
+def validation_draw(system, n_val: int, edge: float | None = None):
+    """``n_val`` training-box parameter vectors (``edge``: in that outer fraction of every range) and
+    their tasks: (params (n_val, P) numpy, tasks pytree with leading axis n_val)."""
+    key = jax.random.PRNGKey(VALIDATION_SEEDS[0])
+    params = np.asarray(system.params.sample_train(key, (n_val,)) if edge is None
+                        else system.params.sample_edge(key, (n_val,), edge))
+    tasks = jax.vmap(system.sample_task)(jax.random.split(jax.random.PRNGKey(VALIDATION_SEEDS[1]), n_val))
+    return params, tasks
+
+
 def validation_vehicles(system, cfg, seeds, n_val: int, edge: float | None = None):
     """Training-box vehicles (their own seed, never the test set) that complete the nominal initial
     segment with the nominal gains under every evaluation seed: (params, tasks, Nominal's episode on them).
     ``edge``: draw them in that outer fraction of the box (``ParamSpace.sample_edge``) instead of uniformly."""
-    key = jax.random.PRNGKey(999)
-    params = np.asarray(system.params.sample_train(key, (n_val,)) if edge is None
-                        else system.params.sample_edge(key, (n_val,), edge))
-    tasks = jax.vmap(system.sample_task)(jax.random.split(jax.random.PRNGKey(998), n_val))
+    params, tasks = validation_draw(system, n_val, edge)
     ep = evaluate(system, adapters.nominal(system), params, tasks, seeds, cfg.n_trials, progress=False)
     keep = np.asarray(ep.launched).all(1)
     sub = lambda x: np.asarray(x)[keep]  # noqa: E731
@@ -337,8 +347,7 @@ def main(argv=None) -> int:
         return 0
     robot = system.is_robot
     n_val = 64 if robot else cfg.n_test  # robots: one task per vector, so more vectors
-    val_params = np.asarray(system.params.sample_train(jax.random.PRNGKey(999), (n_val,)))
-    val_tasks = jax.vmap(system.sample_task)(jax.random.split(jax.random.PRNGKey(998), n_val))
+    val_params, val_tasks = validation_draw(system, n_val)
     test_params, test_tasks = test_set(cfg, system)
     seeds = list(range(100, 100 + args.seeds))
     scale = report.BENCH_SCALE.get(system.name, 1.0)

@@ -3,7 +3,8 @@ normaliser,sweep} --system NAME``.
 
 Everything goes under ``<results>/<system>/``: ``dataset/`` (resumable chunks + dataset.npz),
 ``train/`` (orbax training checkpoints, resumable), ``models/seed_<k>/{model,model_phase1,reptile,fpacoh}`` (one
-trained model per training seed; ``model_nll`` for the ALPaCA-loss variant), ``eval/<method>/``
+trained model per training seed; ``model_nll`` for the ALPaCA-loss variant, ``model_cal`` the MSE model with
+its uncertainty calibrated on the validation tasks), ``eval/<method>/``
 (one file per finished method and training seed, so an interrupted evaluation resumes),
 ``table.md``/``table.csv``, ``search.md``/``search.csv`` and the PNG figures.  An evaluation on another
 test set than the protocol's (``--test-set NAME``, or ``eval-ood`` of a paper folder) writes the same
@@ -71,7 +72,7 @@ def train_fingerprint(cfg: ExperimentConfig, root: Path, phase2_loss: str) -> st
 def stage_train(cfg: ExperimentConfig, root: Path, progress: bool = True, phase2_loss: str | None = None) -> list:
     """Train OCCAM for every training seed of ``cfg`` in one seed-vmapped program (or, with
     ``phase2_loss='nll'``, the ALPaCA-loss variant)."""
-    from occam_jax.train import fit_seeds
+    from occam_jax.train import calibrate_uncertainty, fit_seeds, prepare, split_tasks
 
     system = system_of(cfg)
     data = dataset.load(root / "dataset", system)
@@ -88,6 +89,13 @@ def stage_train(cfg: ExperimentConfig, root: Path, progress: bool = True, phase2
         outs.append(checkpoint.save_model(model_dir(root, seed, kind), final, extra, fingerprint=fp))
         if kind == "model":
             checkpoint.save_model(model_dir(root, seed, "model_phase1"), phase1, extra, fingerprint=fp)
+            val = split_tasks(prepare(system, data, final.scalers), tcfg.val_fraction)[1]
+            calibrated, factor = calibrate_uncertainty(final, val)
+            checkpoint.save_model(model_dir(root, seed, "model_cal"), calibrated,
+                                  dict(extra, uncertainty_scale=factor), fingerprint=fp)
+            if distributed.is_main():
+                print(f"[train] {system.name} seed {seed}: uncertainty scale {factor:.3g} on the validation tasks "
+                      f"-> {model_dir(root, seed, 'model_cal')}")
         if not distributed.is_main():
             continue
         report.plot_training(log, model_dir(root, seed, kind.replace("model", "training") + ".png"),

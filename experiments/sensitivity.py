@@ -289,8 +289,9 @@ def main(argv=None) -> int:
                     help="'paper': the paper's trial count and search candidates (results/<system>_paper/)")
     ap.add_argument("--train-seeds", type=int, default=1,
                     help="score every setting by the mean over the models of the first K training seeds")
-    ap.add_argument("--model", default="model", choices=("model", "model_nll"),
-                    help="which trained OCCAM model: the MSE phase-2 loss (model) or the NLL one (model_nll)")
+    ap.add_argument("--model", default="model", choices=("model", "model_nll", "model_cal"),
+                    help="which trained OCCAM model: the MSE phase-2 loss (model), the NLL one (model_nll) or the "
+                         "MSE one with its uncertainty calibrated on the validation tasks (model_cal)")
     ap.add_argument("--method", default="OCCAM", choices=("OCCAM", "F-PACOH"),
                     help="whose schedule: OCCAM's, or F-PACOH's (benchmarks; `make baselines` first)")
     ap.add_argument("--schedules", default=None,

@@ -198,16 +198,68 @@ def phase2_task_loss(model: OccamModel, g, t, h, y, valid, key, kind: str = "mse
     phi = task_phi(model, g, t, h)
     prior = Belief(model.prior_mean, model.prior_cov())
     post = filter_sequence(prior, phi, y, model.Q(), model.R(), seen & valid)
-    mean = jnp.einsum("pbm,b->pm", phi, post.mean)
     if kind == "mse":
-        per_point = jnp.mean((mean - y) ** 2, -1)
+        per_point = jnp.mean((jnp.einsum("pbm,b->pm", phi, post.mean) - y) ** 2, -1)
     else:
-        cov = jnp.einsum("pbm,bc,pcn->pmn", phi, post.cov, phi) + model.R()
-        chol = jnp.linalg.cholesky(cov)
-        r = jax.scipy.linalg.solve_triangular(chol, (y - mean)[..., None], lower=True)[..., 0]
-        logdet = 2 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), -1)
+        r, logdet = _whitened_residuals(model, phi, post, y)
         per_point = 0.5 * (jnp.sum(r**2, -1) + logdet) / y.shape[-1]
     return _masked_mean(per_point, valid), _masked_mean(per_point, valid & ~seen)
+
+
+def _whitened_residuals(model: OccamModel, phi, post: Belief, y):
+    """Residuals of y (P, M) whitened by the predictive covariance Phi^T Sigma Phi + R, and its log-det:
+    ((P, M), (P,))."""
+    mean = jnp.einsum("pbm,b->pm", phi, post.mean)
+    cov = jnp.einsum("pbm,bc,pcn->pmn", phi, post.cov, phi) + model.R()
+    chol = jnp.linalg.cholesky(cov)
+    r = jax.scipy.linalg.solve_triangular(chol, (y - mean)[..., None], lower=True)[..., 0]
+    return r, 2 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), -1)
+
+
+# ---------------------------------------------------------------------------------------
+# Uncertainty calibration after training
+@jax.jit
+def whitened_error(model: OccamModel, data: TrainData, n_seen) -> jax.Array:
+    """() mean squared whitened residual per metric of the points after the first ``n_seen`` of every
+    task, the filter having seen those first points: 1 when the predictive variance matches the errors."""
+    B = data.y.shape[1]
+    seen = jnp.arange(B) < n_seen
+
+    def one(g, t, h, y, valid):
+        phi = task_phi(model, g, t, h)
+        post = filter_sequence(Belief(model.prior_mean, model.prior_cov()), phi, y, model.Q(), model.R(), seen & valid)
+        r, _ = _whitened_residuals(model, phi, post, y)
+        unseen = valid & ~seen
+        return jnp.sum(jnp.where(unseen[:, None], r**2, 0.0)), jnp.sum(unseen) * y.shape[-1]
+
+    total, count = jax.vmap(one)(data.gains, data.task, data.history, data.y, data.valid)
+    return jnp.sum(total) / jnp.maximum(jnp.sum(count), 1)
+
+
+def scale_uncertainty(model: OccamModel, c) -> OccamModel:
+    """Sigma0, Q and R times ``c`` (> 0): the posterior mean stays (the Kalman gain is scale-free),
+    every covariance the filter gives is ``c`` times larger (up to R's fixed floor)."""
+    root = jnp.sqrt(jnp.asarray(c, jnp.float32))
+    return model.replace(prior_chol=model.prior_chol * root, q_chol=model.q_chol * root, r_chol=model.r_chol * root)
+
+
+def calibrate_uncertainty(model: OccamModel, data: TrainData, n_seen: int | None = None,
+                          iters: int = 3) -> tuple[OccamModel, float]:
+    """The model whose predictive variance matches its errors on ``data`` (validation tasks): Sigma0, Q and R
+    scaled by the maximum-likelihood factor of one variance scale, the mean squared whitened residual
+    (``iters`` fixed-point steps absorb R's floor).  With the filter-then-predict MSE loss the common scale
+    of the three is not learned, so beta and the safe mode's kappas mean different things per training
+    seed without this.  ``n_seen``: points filtered per task (default half).  Returns (model, total factor)."""
+    n_seen = data.y.shape[1] // 2 if n_seen is None else int(n_seen)
+    if not 0 < n_seen < data.y.shape[1]:
+        raise ValueError(f"n_seen must lie in 1..{data.y.shape[1] - 1}, got {n_seen}")
+    total = 1.0
+    for _ in range(iters):
+        c = float(whitened_error(model, data, n_seen))
+        if not np.isfinite(c) or c <= 0:
+            raise ValueError(f"calibration factor {c} is not a positive number: are the validation tasks valid?")
+        model, total = scale_uncertainty(model, c), total * c
+    return model, total
 
 
 # ---------------------------------------------------------------------------------------

@@ -135,11 +135,10 @@ CONFIGS = {
         # chosen on validation (results/racecar/sensitivity.md): a constant mild risk aversion, and a
         # crash valued at 10 reward units (~ the reward of the 10-20 segments a crash forfeits).
         # Safe mode (docs/safety.md, chosen over three training seeds on validation cars near the
-        # training box's faces): once a lap segment was driven without a crash, only gains predicted
-        # better than the best such gains at one posterior std of the difference and at most 0.02 less
-        # likely to survive at one std, else those gains again; search.paper() is the paper's method.
-        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0, improve_kappa=1.0,
-                            survival_drop=0.02, survival_kappa=1.0),
+        # training box's faces, by the paired crash-excess rule): once a lap segment was driven without
+        # a crash, only gains predicted better than the best such gains at two posterior stds of the
+        # difference, else those gains again; search.paper() is the paper's method.
+        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0, improve_kappa=2.0),
         x_per_trial=75 / 300,
         x_label="laps driven",
         embed_param=2,  # friction limit

@@ -93,6 +93,10 @@ SAFE_GRID = (
     ("improve 1 + drop 0, kappa 2", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=2.0), None),
     ("improve 1 + drop 0, kappa 1 + chance 0.8",
      dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=1.0, min_survival=0.8), None),
+    # close to the nominal gains: the warm start with a stricter improvement test or a small safe set
+    ("warm + improve 2", dict(improve_kappa=2.0), True),
+    ("warm + improve 1 + trust 0.1", dict(improve_kappa=1.0, trust_radius=0.1), True),
+    ("warm + improve 1 + drop 0, kappa 2", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=2.0), True),
 ) + tuple(  # the survival-drop constraint: drop x its kappa x the improvement constraint x the warm start
     (("warm + " if warm else "") + (f"improve {imp:g} + " if imp is not None else "") + f"drop {drop:g}, kappa {kap:g}",
      dict(survival_drop=drop, survival_kappa=kap, **({} if imp is None else dict(improve_kappa=imp))), warm or None)

@@ -190,10 +190,13 @@ CONFIGS = {
         seeds=(0, 1, 2),
         n_trials=20,
         # the race car's validated schedule and survival weight.  Safe mode (docs/safety.md, chosen on
-        # validation robots): P(survive) - 1 std >= 0.8 and predicted better than the best behaviour
-        # walked without a fall at one posterior std, else that behaviour again
-        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0, min_survival=0.8,
-                            survival_kappa=1.0, improve_kappa=1.0),
+        # validation robots over three training seeds; no setting met the paired crash-excess rule, so the
+        # lowest bound): the nominal behaviour first, then only behaviours predicted better than the best
+        # one walked without a fall at one posterior std and at least as likely to survive at two,
+        # else that behaviour again
+        warm_start=True,
+        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0, improve_kappa=1.0,
+                            survival_drop=0.0, survival_kappa=2.0),
         x_per_trial=3.0,
         x_label="time (s)",
         embed_param=0,  # payload

@@ -28,7 +28,7 @@ row beside them; in-distribution test sets on the robots; the race car under the
 braking and crash rules)."""
 
 TABLES = ("table", "search", "loss_comparison", "mass_drop", "friction_sweep", "drifting_grip", "sensitivity",
-          "sensitivity_model_nll", "sensitivity_f_pacoh")
+          "sensitivity_model_nll", "sensitivity_model_cal", "sensitivity_f_pacoh")
 
 
 # supp. Table 11 (in-distribution robots): (average final reward, crash %) per method and robot

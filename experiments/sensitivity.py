@@ -18,8 +18,8 @@ Safe mode (robots, ``--safe``): a grid over the chance constraint (``min_surviva
 (``survival_drop``), the safe set (``trust_radius``), the survival weight and the warm start, on
 validation vehicles drawn from the training box that complete the nominal initial segment with the
 nominal gains.  The chosen setting is the one with the highest validation final reward among those
-whose validation crash rate is at most Nominal's + 2 percentage points (the lowest crash rate if
-none is).  Writes results/<system>/safe_validation.{md,csv}.  ``--safe-test`` then evaluates the
+whose paired crash excess over Nominal plus one standard error is at most 2 percentage points (the
+lowest such bound if none is; ``choose_safe``).  Writes results/<system>/safe_validation.{md,csv}.  ``--safe-test`` then evaluates the
 config's search (the chosen safe mode), the paper's method (``SearchConfig.paper()``) and Nominal
 on the test set and on further draws (``--test-seeds``); writes safe_test.{md,csv}.  With
 ``--train-seeds K`` both pool the runs of the first K training seeds' models (``run train --seeds K``)
@@ -247,7 +247,7 @@ def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None, edg
                             f"{system.name}: safe mode on {params.shape[0]} validation vehicles ({where}, "
                             f"complete the nominal initial segment) x {len(seeds)} seeds x {len(models)} training "
                             f"seed(s); chosen: highest final reward whose paired crash excess over Nominal "
-                            f"+ 1 SE <= 2 points")
+                            f"+ 1 SE <= 2 points (else the lowest such bound)")
     print(md)
     return md
 

@@ -227,14 +227,14 @@ def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None, edg
         st, spread = robot_stats(ep, cfg.last_k), _seed_spread(eps, cfg.last_k)
         checks.append(survival_mismatches(system, ep))
         stats.append(st)
+        excess = crash_excess(st, nominal)
         rows.append(dict(setting=label, min_survival=search.min_survival, survival_kappa=search.survival_kappa,
                          trust_radius=search.trust_radius, improve_kappa=search.improve_kappa,
                          survival_drop=search.survival_drop,
                          survival_weight=search.survival_weight, warm_start=warm, **_fmt(st),
-                         **{"crash excess over Nominal (points ± SE)": "{:+.1f} ± {:.1f}".format(*crash_excess(st, nominal))},
+                         **{"crash excess over Nominal (points ± SE)": "{:+.1f} ± {:.1f}".format(*excess)},
                          **spread))
-        print(f"[safe] {label}: {_fmt(st)} excess {crash_excess(st, nominal)} {spread} ({time.time() - t0:.0f} s)",
-              flush=True)
+        print(f"[safe] {label}: {_fmt(st)} excess {excess} {spread} ({time.time() - t0:.0f} s)", flush=True)
     best = choose_safe(stats, nominal)
     rows.append(dict(setting="Nominal", min_survival="-", survival_kappa="-", trust_radius="-", improve_kappa="-",
                      survival_drop="-", survival_weight="-", warm_start="-", **_fmt(nominal)))

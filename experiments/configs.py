@@ -213,6 +213,9 @@ SMOKE = dict(n_tasks=64, points_per_task=32, chunk_tasks=32, n_test=4, seeds=(0,
 # Hartmann with uniform search candidates only (the authors' benchmark runners), the in-distribution
 # test sets on the robots, and five training seeds on the benchmarks, three on the robots.
 PAPER_TRIALS = {"branin": 100, "hartmann": 40}
+# the authors' benchmark datasets (tasks, points per task; their generation scripts): every method of the
+# benchmarks' paper protocol meta-trains on this much data (the default pipeline keeps 1500 x 64)
+PAPER_DATA = {"branin": (80, 32), "hartmann": (100, 32)}
 PROTOCOLS = ("default", "paper")
 # OCCAM's phase-2 loss at the paper's trial counts, chosen on validation parameters over five training
 # seeds at each loss's own validated schedule (`python -m experiments.sensitivity --protocol paper
@@ -269,15 +272,17 @@ def with_system_options(cfg: ExperimentConfig, options) -> ExperimentConfig:
 
 
 def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
-    """``cfg`` under the paper's protocol (beta schedule: ``PAPER_BETA`` over the new trial count;
-    OCCAM's phase-2 loss: ``PAPER_OCCAM_LOSS``; system options: ``PAPER_SYSTEM_OPTIONS``)."""
+    """``cfg`` under the paper's protocol (dataset: ``PAPER_DATA``; beta schedule: ``PAPER_BETA`` over the
+    new trial count; OCCAM's phase-2 loss: ``PAPER_OCCAM_LOSS``; system options: ``PAPER_SYSTEM_OPTIONS``)."""
     cfg = with_system_options(cfg, PAPER_SYSTEM_OPTIONS.get(cfg.system, ()))
     if cfg.system in PAPER_TRIALS:
         n, s = PAPER_TRIALS[cfg.system], cfg.search
         beta0, beta_last = PAPER_BETA.get(cfg.system, (s.beta0, s.beta0 + s.beta_step * (cfg.n_trials - 1)))
         # uniform candidates plus only the last chosen gains (no jittered copies of previous optima)
         search = dataclasses.replace(s, n_previous=1, n_jitter=0, **linear_beta(beta0, beta_last, n))
-        return cfg.scaled(n_trials=n, search=search, train_seeds=tuple(range(5)),
+        n_tasks, points = PAPER_DATA[cfg.system]
+        return cfg.scaled(n_trials=n, search=search, train_seeds=tuple(range(5)), n_tasks=n_tasks,
+                          points_per_task=points,
                           row_beta=PAPER_ROW_BETA.get(cfg.system, ()),
                           occam_loss=PAPER_OCCAM_LOSS.get(cfg.system, cfg.occam_loss))
     return cfg.scaled(test_set="in_distribution", train_seeds=tuple(range(3)))

@@ -170,13 +170,21 @@ def validation_draw(system, n_val: int, edge: float | None = None):
     return params, tasks
 
 
-def validation_vehicles(system, cfg, seeds, n_val: int, edge: float | None = None):
-    """Training-box vehicles (their own seed, never the test set) that complete the nominal initial
-    segment with the nominal gains under every evaluation seed: (params, tasks, Nominal's episode on them).
+VALIDATION_KEEP = ("initial", "whole")
+
+
+def validation_vehicles(system, cfg, seeds, n_val: int, edge: float | None = None, keep_rule: str = "initial"):
+    """Training-box vehicles (their own seed, never the test set) on which the nominal gains complete,
+    under every evaluation seed, the nominal initial segment (``keep_rule="initial"``) or every trial
+    without a crash (``"whole"``): (params, tasks, Nominal's episode on them).
     ``edge``: draw them in that outer fraction of the box (``ParamSpace.sample_edge``) instead of uniformly."""
+    if keep_rule not in VALIDATION_KEEP:
+        raise ValueError(f"keep_rule must be one of {VALIDATION_KEEP}, got {keep_rule!r}")
     params, tasks = validation_draw(system, n_val, edge)
     ep = evaluate(system, adapters.nominal(system), params, tasks, seeds, cfg.n_trials, progress=False)
     keep = np.asarray(ep.launched).all(1)
+    if keep_rule == "whole":
+        keep &= ~np.asarray(ep.crashed).any(-1).any(-1)
     sub = lambda x: np.asarray(x)[keep]  # noqa: E731
     return params[keep], jax.tree.map(sub, tasks), jax.tree.map(sub, ep)
 
@@ -206,11 +214,15 @@ def _fill(rows: list[dict]) -> list[dict]:
     return [{k: r.get(k, "-") for k in keys} for r in rows]
 
 
-def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None, edge: float | None = None) -> str:
-    """The safe-mode grid on validation vehicles (``edge``: near the training box's faces); with several
-    models (training seeds) every setting's numbers pool the runs of all of them."""
-    params, tasks, nominal_ep = validation_vehicles(system, cfg, seeds, n_val, edge)
-    print(f"[safe] {params.shape[0]} of {n_val} validation vehicles complete the nominal initial segment")
+def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None, edge: float | None = None,
+              keep_rule: str = "initial") -> str:
+    """The safe-mode grid on validation vehicles (``edge``: near the training box's faces; ``keep_rule``:
+    see ``validation_vehicles``); with several models (training seeds) every setting's numbers pool the
+    runs of all of them."""
+    params, tasks, nominal_ep = validation_vehicles(system, cfg, seeds, n_val, edge, keep_rule)
+    kept = ("complete the nominal initial segment" if keep_rule == "initial"
+            else "fly every trial without a crash with the nominal gains")
+    print(f"[safe] {params.shape[0]} of {n_val} validation vehicles {kept}")
     base = cfg.search.paper()
     nominal = robot_stats(nominal_ep, cfg.last_k)
     checks = [survival_mismatches(system, nominal_ep)]
@@ -243,9 +255,10 @@ def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None, edg
     bad, total = (sum(c[j] for c in checks) for j in (0, 1))
     print(f"[safe] survival metric != 1 - crashed in {bad} of {total} alive trials")
     where = "training box" if edge is None else f"training box, outer {edge:g} of every range"
-    md = report.write_table(_fill(rows), root / ("safe_validation" if edge is None else "safe_validation_edge"),
+    stem = "safe_validation" + ("" if edge is None else "_edge") + ("" if keep_rule == "initial" else "_whole")
+    md = report.write_table(_fill(rows), root / stem,
                             f"{system.name}: safe mode on {params.shape[0]} validation vehicles ({where}, "
-                            f"complete the nominal initial segment) x {len(seeds)} seeds x {len(models)} training "
+                            f"{kept}) x {len(seeds)} seeds x {len(models)} training "
                             f"seed(s); chosen: highest final reward whose paired crash excess over Nominal "
                             f"+ 1 SE <= 2 points (else the lowest such bound)")
     print(md)
@@ -314,6 +327,10 @@ def main(argv=None) -> int:
     ap.add_argument("--val-edge", type=float, default=None, metavar="F",
                     help="--safe: draw the validation vehicles in the outer fraction F of every training range "
                          "(ParamSpace.sample_edge; writes safe_validation_edge.*) instead of uniformly")
+    ap.add_argument("--val-keep", default="initial", choices=VALIDATION_KEEP,
+                    help="--safe: keep the validation vehicles on which the nominal gains complete the initial "
+                         "segment ('initial') or every trial without a crash ('whole': writes *_whole.*), "
+                         "under every evaluation seed")
     ap.add_argument("--folder", default=None, help="results sub-folder (default: the system name)")
     ap.add_argument("--system-option", action="append", default=[], metavar="NAME=VALUE", type=system_option,
                     help="set a system option over the config's (repeatable), e.g. backend=analytic")
@@ -345,7 +362,7 @@ def main(argv=None) -> int:
             only = args.settings.split(";") if args.settings else []
             if args.settings_with:
                 only += [label for label, _, _ in SAFE_GRID if args.settings_with in label]
-            safe_grid(cfg, system, models, root, seeds, args.n_val, only or None, args.val_edge)
+            safe_grid(cfg, system, models, root, seeds, args.n_val, only or None, args.val_edge, args.val_keep)
         if args.safe_test:
             test_seeds = [int(v) for v in args.test_seeds.split(",")] if args.test_seeds else [cfg.test_seed]
             safe_test(cfg, system, models, root, test_seeds, list(cfg.seeds), args.safe_only)

@@ -122,13 +122,17 @@ def test_n_tasks_runs_another_dataset_size_in_its_own_folder(tmp_path):
 
 
 def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
-    """supp. Fig. 1: 100 Branin and 40 Hartmann trials, uniform candidates; Table 11: in-distribution robots."""
+    """supp. Fig. 1: 100 Branin and 40 Hartmann trials, uniform candidates, the authors' datasets;
+    Table 11: in-distribution robots."""
     from experiments.configs import PAPER_BETA, PAPER_ROWS, get_config
 
     last = lambda c: c.search.beta0 + c.search.beta_step * (c.n_trials - 1)  # noqa: E731
     for name, trials in (("branin", 100), ("hartmann", 40)):
         base, paper = get_config(name), get_config(name, protocol="paper")
         assert paper.n_trials == trials and len(paper.train_seeds) >= 5
+        # the authors' benchmark datasets (80 x 32 Branin, 100 x 32 Hartmann); the default keeps 1500 x 64
+        assert (paper.n_tasks, paper.points_per_task) == {"branin": (80, 32), "hartmann": (100, 32)}[name]
+        assert (base.n_tasks, base.points_per_task) == (1500, 64)
         assert paper.search.n_jitter == 0 and paper.search.n_previous == 1
         # the chosen end points over the paper's trial count, else the default schedule's
         beta0, beta_last = PAPER_BETA.get(name, (base.search.beta0, last(base)))

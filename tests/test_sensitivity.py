@@ -79,3 +79,35 @@ def test_several_training_seeds_pool_their_runs_and_report_each_seeds_reward():
     st = robot_stats(pool(eps), 2)
     assert st["runs"] == 8 and st["crash"] == 0.0
     np.testing.assert_allclose(st["reward"], np.mean(alone), rtol=1e-6)
+
+
+def test_validation_vehicles_keep_those_the_nominal_gains_launch_or_fly_throughout():
+    """A toy robot crashes its initial segment when theta > 0.55 and a later one when theta > 0.5:
+    'initial' keeps exactly theta <= 0.55, 'whole' exactly theta <= 0.5, and the kept Nominal runs match."""
+    import dataclasses
+
+    import jax.numpy as jnp
+    import numpy as np
+    import pytest
+
+    from experiments.configs import get_config
+    from experiments.sensitivity import validation_draw, validation_vehicles
+    from tests.toys import CountingSystem, SYSTEM
+
+    @dataclasses.dataclass(frozen=True)
+    class ThresholdCrash(CountingSystem):
+        def run_segment(self, params, gains, task, state, key):
+            seg = super().run_segment(params, gains, task, state, key)
+            return seg._replace(crashed=jnp.where(state == 0, params[0] > 0.55, (state == 2) & (params[0] > 0.5)))
+
+    system = ThresholdCrash(**{f.name: getattr(SYSTEM, f.name) for f in dataclasses.fields(SYSTEM)})
+    cfg = get_config("branin").scaled(n_trials=5)
+    theta = validation_draw(system, 40)[0][:, 0]
+    assert (theta > 0.55).any() and ((theta > 0.5) & (theta <= 0.55)).any() and (theta <= 0.5).any()
+    for rule, limit in (("initial", 0.55), ("whole", 0.5)):
+        params, _, ep = validation_vehicles(system, cfg, [0, 1], 40, keep_rule=rule)
+        np.testing.assert_array_equal(params[:, 0], theta[theta <= limit])
+        assert np.asarray(ep.launched).all()
+        assert np.asarray(ep.crashed).any(-1).any(-1).tolist() == (params[:, 0] > 0.5).tolist()
+    with pytest.raises(ValueError, match="keep_rule"):
+        validation_vehicles(system, cfg, [0], 4, keep_rule="most")

@@ -216,6 +216,12 @@ PAPER_TRIALS = {"branin": 100, "hartmann": 40}
 # the authors' benchmark datasets (tasks, points per task; their generation scripts): every method of the
 # benchmarks' paper protocol meta-trains on this much data (the default pipeline keeps 1500 x 64)
 PAPER_DATA = {"branin": (80, 32), "hartmann": (100, 32)}
+# OCCAM's meta-training on those datasets (TrainConfig fields over the config's; the authors' learning rates
+# are not published), chosen on validation parameters over five training seeds at each variant's best
+# schedule (docs/results.md).  Branin: one task per Adam step at lr 1e-3 for four times supp. Table 2's
+# epochs, 1.00 (between training seeds +- 0.31), against 3.16 with the default 8 tasks per step, 1.96 /
+# 1.28 / 1.17 at one, two and eight times the epochs, and 6.37 / 2.78 at lr 1e-4 / 3e-4.
+PAPER_TRAIN = {"branin": dict(tasks_per_step=1, phase1_epochs=200, phase2_epochs=180)}
 PROTOCOLS = ("default", "paper")
 # OCCAM's phase-2 loss at the paper's trial counts, chosen on validation parameters over five training
 # seeds at each loss's own validated schedule (`python -m experiments.sensitivity --protocol paper
@@ -272,8 +278,9 @@ def with_system_options(cfg: ExperimentConfig, options) -> ExperimentConfig:
 
 
 def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
-    """``cfg`` under the paper's protocol (dataset: ``PAPER_DATA``; beta schedule: ``PAPER_BETA`` over the
-    new trial count; OCCAM's phase-2 loss: ``PAPER_OCCAM_LOSS``; system options: ``PAPER_SYSTEM_OPTIONS``)."""
+    """``cfg`` under the paper's protocol (dataset and training: ``PAPER_DATA``, ``PAPER_TRAIN``; beta
+    schedule: ``PAPER_BETA`` over the new trial count; OCCAM's phase-2 loss: ``PAPER_OCCAM_LOSS``; system
+    options: ``PAPER_SYSTEM_OPTIONS``)."""
     cfg = with_system_options(cfg, PAPER_SYSTEM_OPTIONS.get(cfg.system, ()))
     if cfg.system in PAPER_TRIALS:
         n, s = PAPER_TRIALS[cfg.system], cfg.search
@@ -281,8 +288,9 @@ def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
         # uniform candidates plus only the last chosen gains (no jittered copies of previous optima)
         search = dataclasses.replace(s, n_previous=1, n_jitter=0, **linear_beta(beta0, beta_last, n))
         n_tasks, points = PAPER_DATA[cfg.system]
+        train = dataclasses.replace(cfg.train, **PAPER_TRAIN.get(cfg.system, {}))
         return cfg.scaled(n_trials=n, search=search, train_seeds=tuple(range(5)), n_tasks=n_tasks,
-                          points_per_task=points,
+                          points_per_task=points, train=train,
                           row_beta=PAPER_ROW_BETA.get(cfg.system, ()),
                           occam_loss=PAPER_OCCAM_LOSS.get(cfg.system, cfg.occam_loss))
     return cfg.scaled(test_set="in_distribution", train_seeds=tuple(range(3)))

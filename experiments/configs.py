@@ -220,15 +220,19 @@ PAPER_DATA = {"branin": (80, 32), "hartmann": (100, 32)}
 # are not published), chosen on validation parameters over five training seeds at each variant's best
 # schedule (docs/results.md).  Branin: one task per Adam step at lr 1e-3 for four times supp. Table 2's
 # epochs, 1.00 (between training seeds +- 0.31), against 3.16 with the default 8 tasks per step, 1.96 /
-# 1.28 / 1.17 at one, two and eight times the epochs, and 6.37 / 2.78 at lr 1e-4 / 3e-4.
-PAPER_TRAIN = {"branin": dict(tasks_per_step=1, phase1_epochs=200, phase2_epochs=180)}
+# 1.28 / 1.17 at one, two and eight times the epochs, and 6.37 / 2.78 at lr 1e-4 / 3e-4 (at one and twice
+# the epochs).  Hartmann: one task per step at Table 2's epochs with the NLL loss, 0.88e-4 (+- 1.07),
+# against 13.3e-4 with 8 tasks per step and 1.69e-4 at twice the epochs; the MSE loss scores 5.57e-4 at
+# its best (8 tasks per step), 7.67e-4 at one task per step and 10.3e-4 / 7.27e-4 at two / four times the
+# epochs.  Both losses of a system train with the same settings.
+PAPER_TRAIN = {"branin": dict(tasks_per_step=1, phase1_epochs=200, phase2_epochs=180),
+               "hartmann": dict(tasks_per_step=1)}
 PROTOCOLS = ("default", "paper")
 # OCCAM's phase-2 loss at the paper's trial counts, chosen on validation parameters over five training
 # seeds at each loss's own validated schedule (`python -m experiments.sensitivity --protocol paper
-# --train-seeds 5 --model model|model_nll`, docs/results.md).  Hartmann: NLL 0.42e-4 (between training
-# seeds +- 0.28) against MSE 11.7e-4 (+- 4.2), apart by far more than the seed spread.  Branin: MSE 1.16
-# (+- 0.22) against NLL 1.29 (+- 0.76), within the spread, so the paper's MSE stays.  A system not listed
-# keeps the paper's MSE.
+# --train-seeds 5 --model model|model_nll`, docs/results.md), with the training of PAPER_TRAIN.
+# Hartmann: NLL 0.88e-4 (between training seeds +- 1.07) against MSE 5.57e-4 at its best training.
+# A system not listed keeps the paper's MSE.
 PAPER_OCCAM_LOSS = {"hartmann": "nll"}
 # the rows of supp. Table 10 (benchmarks), and OCCAM with the other phase-2 loss beside it;
 # the robots' paper runs evaluate every method
@@ -240,11 +244,11 @@ PAPER_ROWS = {s: ("F-PACOH", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)
 # (beta0, beta_last) of the OCCAM rows' linear schedule at the paper's trial counts, chosen on validation
 # parameters over the five training seeds' models of OCCAM's loss (the sensitivity command above; docs/
 # results.md); a system not listed keeps its default schedule's end points
-PAPER_BETA = {"branin": (0.5, 0.0), "hartmann": (0.5, -0.5)}
+PAPER_BETA = {"branin": (0.5, 0.0), "hartmann": (0.5, -1.0)}
 # rows with their own schedule at the paper's trial counts, each chosen on the same validation parameters
 # (the other loss's models over five trainings, `--method F-PACOH` over three on Branin and two on Hartmann)
 PAPER_ROW_BETA = {"branin": (("OCCAM (NLL loss)", 2.0, -0.5), ("F-PACOH", 2.0, 0.0)),
-                  "hartmann": (("OCCAM (MSE loss)", 1.0, -1.0), ("F-PACOH", 2.0, 0.0))}
+                  "hartmann": (("OCCAM (MSE loss)", 0.5, -0.5), ("F-PACOH", 2.0, 0.0))}
 
 
 # system options of the paper's protocol: the race car with the original code's braking and crash

@@ -62,6 +62,11 @@ class ExperimentConfig:
     def scaled(self, **changes) -> "ExperimentConfig":
         return dataclasses.replace(self, **changes)
 
+    def with_search(self, search: SearchConfig) -> "ExperimentConfig":
+        """This config with ``search`` for every row: the rows' own schedules (``row_beta``) are dropped,
+        so a validation grid over one method's schedule evaluates the schedule it names."""
+        return dataclasses.replace(self, search=search, row_beta=())
+
     def search_for(self, row: str) -> SearchConfig:
         """The search of table row ``row``: the config's, with the row's own beta schedule if it has one."""
         for name, beta0, beta_last in self.row_beta:

@@ -353,7 +353,7 @@ def main(argv=None) -> int:
         fpacoh = baselines.baselines(cfg, system)["fpacoh"]
         some = cfg.scaled(train_seeds=cfg.train_seeds[:args.train_seeds])
         adapters_for = lambda search: baselines.load_adapters(  # noqa: E731
-            some.scaled(search=search), root, system, model_dir, [fpacoh])[fpacoh.row][0]
+            some.with_search(search), root, system, model_dir, [fpacoh])[fpacoh.row][0]
     else:
         adapters_for = lambda search: [adapters.occam(m, search, first_gains=warm) for m in models]  # noqa: E731
     if args.safe or args.safe_test:

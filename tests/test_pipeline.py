@@ -1,4 +1,5 @@
 """The command-line pipeline end to end on a tiny Branin, and its error handling."""
+import dataclasses
 import json
 import subprocess
 import sys
@@ -141,6 +142,12 @@ def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
             own = paper.scaled(search=paper.search_for(row))
             assert np.isclose(own.search.beta0, b0) and np.isclose(last(own), b1)
         assert paper.search_for("Reptile") == paper.search
+        # a validation grid over one row's schedule (sensitivity --method F-PACOH) evaluates the schedule it
+        # names, not the row's chosen one
+        grid = dataclasses.replace(paper.search, beta0=7.0, beta_step=-0.25)
+        for row, b0, _ in paper.row_beta:
+            assert paper.scaled(search=grid).search_for(row).beta0 == b0
+            assert paper.with_search(grid).search_for(row) == grid
         assert paper.loss_variant_row() in PAPER_ROWS[name] and "OCCAM" in PAPER_ROWS[name]
     # Hartmann's OCCAM rows run the loss chosen on validation (NLL), the default keeps the paper's MSE
     assert get_config("hartmann", protocol="paper").occam_loss == "nll"

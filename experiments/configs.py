@@ -251,9 +251,12 @@ PAPER_ROWS = {s: ("F-PACOH", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)
 # results.md); a system not listed keeps its default schedule's end points
 PAPER_BETA = {"branin": (0.5, 0.0), "hartmann": (0.5, -1.0)}
 # rows with their own schedule at the paper's trial counts, each chosen on the same validation parameters
-# (the other loss's models over five trainings, `--method F-PACOH` over three on Branin and two on Hartmann)
-PAPER_ROW_BETA = {"branin": (("OCCAM (NLL loss)", 2.0, -0.5), ("F-PACOH", 2.0, 0.0)),
-                  "hartmann": (("OCCAM (MSE loss)", 0.5, -0.5), ("F-PACOH", 2.0, 0.0))}
+# over five trainings (the other loss's models; `--method F-PACOH` over beta0 0.5-4 on Branin and 0-4 on
+# Hartmann, each with beta_last 0, -0.5, -1).  F-PACOH: Branin 0.468 at 2 -> -0.5 (0.473-0.52 for beta0
+# 1-4, 1.83-2.35 at 0.5); Hartmann 33.5e-4 at 4 -> 0 (39.1e-4 at 2 -> -0.5; the grid's edge, the spread
+# between training seeds +- 9-31e-4)
+PAPER_ROW_BETA = {"branin": (("OCCAM (NLL loss)", 2.0, -0.5), ("F-PACOH", 2.0, -0.5)),
+                  "hartmann": (("OCCAM (MSE loss)", 0.5, -0.5), ("F-PACOH", 4.0, 0.0))}
 
 
 # system options of the paper's protocol: the race car with the original code's braking and crash

@@ -194,14 +194,14 @@ CONFIGS = {
         n_test=15,  # x the 8 test commands
         seeds=(0, 1, 2),
         n_trials=20,
-        # the race car's validated schedule and survival weight.  Safe mode (docs/safety.md, chosen on
-        # validation robots over three training seeds; no setting met the paired crash-excess rule, so the
-        # lowest bound): the nominal behaviour first, then only behaviours predicted better than the best
-        # one walked without a fall at one posterior std and at least as likely to survive at two,
-        # else that behaviour again
+        # the race car's validated schedule and survival weight.  Safe mode (docs/safety.md, chosen over
+        # three training seeds on validation robots that the nominal behaviour walks throughout, by the
+        # paired crash-excess rule): the nominal behaviour first, then only behaviours within 0.1
+        # (normalised) of ones already walked, predicted better than the best of them at two posterior
+        # std and to survive with probability >= 0.8 at one, else the best behaviour walked so far
         warm_start=True,
-        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0, improve_kappa=1.0,
-                            survival_drop=0.0, survival_kappa=2.0),
+        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0, improve_kappa=2.0,
+                            trust_radius=0.1, min_survival=0.8, survival_kappa=1.0),
         x_per_trial=3.0,
         x_label="time (s)",
         embed_param=0,  # payload

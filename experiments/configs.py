@@ -273,8 +273,8 @@ PAPER_SYSTEM_OPTIONS = {"racecar": (("braking", "steer"), ("crash_rule", "final"
 # device; `make paper` runs on one per core (the evaluation of a 64-robot quadruped batch: 1.98x as fast
 # on two devices as on one).
 PAPER_MINUTES: dict[str, dict[str, float]] = {
-    "branin": {"dataset": 0.1, "train": 1.5, "train-nll": 1.9, "train-baselines": 6.9, "eval": 9.7},
-    "hartmann": {"dataset": 0.1, "train": 2.1, "train-nll": 2.5, "train-baselines": 12.8, "eval": 4.4},
+    "branin": {"dataset": 0.1, "train": 0.5, "train-nll": 0.5, "train-baselines": 0.6, "eval": 9.1},
+    "hartmann": {"dataset": 0.1, "train": 0.4, "train-nll": 0.4, "train-baselines": 0.8, "eval": 3.9},
     "racecar": {"dataset": 3.2, "train": 3.0, "train-nll": 4.4, "train-baselines": 11.6, "eval": 14.7,
                 "eval-ood": 9.4},
     "quadrotor": {"dataset": 12.8, "train": 6.8, "train-nll": 9.1, "train-baselines": 15.6, "eval": 11.4,

@@ -170,7 +170,9 @@ def validation_draw(system, n_val: int, edge: float | None = None):
     return params, tasks
 
 
-VALIDATION_KEEP = ("initial", "whole")
+# which validation vehicles a grid keeps: rule -> what the nominal gains do on them under every evaluation seed
+VALIDATION_KEEP = {"initial": "complete the nominal initial segment",
+                   "whole": "fly every trial without a crash with the nominal gains"}
 
 
 def validation_vehicles(system, cfg, seeds, n_val: int, edge: float | None = None, keep_rule: str = "initial"):
@@ -179,7 +181,7 @@ def validation_vehicles(system, cfg, seeds, n_val: int, edge: float | None = Non
     without a crash (``"whole"``): (params, tasks, Nominal's episode on them).
     ``edge``: draw them in that outer fraction of the box (``ParamSpace.sample_edge``) instead of uniformly."""
     if keep_rule not in VALIDATION_KEEP:
-        raise ValueError(f"keep_rule must be one of {VALIDATION_KEEP}, got {keep_rule!r}")
+        raise ValueError(f"keep_rule must be one of {tuple(VALIDATION_KEEP)}, got {keep_rule!r}")
     params, tasks = validation_draw(system, n_val, edge)
     ep = evaluate(system, adapters.nominal(system), params, tasks, seeds, cfg.n_trials, progress=False)
     keep = np.asarray(ep.launched).all(1)
@@ -220,8 +222,7 @@ def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None, edg
     see ``validation_vehicles``); with several models (training seeds) every setting's numbers pool the
     runs of all of them."""
     params, tasks, nominal_ep = validation_vehicles(system, cfg, seeds, n_val, edge, keep_rule)
-    kept = ("complete the nominal initial segment" if keep_rule == "initial"
-            else "fly every trial without a crash with the nominal gains")
+    kept = VALIDATION_KEEP[keep_rule]
     print(f"[safe] {params.shape[0]} of {n_val} validation vehicles {kept}")
     base = cfg.search.paper()
     nominal = robot_stats(nominal_ep, cfg.last_k)
@@ -327,7 +328,7 @@ def main(argv=None) -> int:
     ap.add_argument("--val-edge", type=float, default=None, metavar="F",
                     help="--safe: draw the validation vehicles in the outer fraction F of every training range "
                          "(ParamSpace.sample_edge; writes safe_validation_edge.*) instead of uniformly")
-    ap.add_argument("--val-keep", default="initial", choices=VALIDATION_KEEP,
+    ap.add_argument("--val-keep", default="initial", choices=tuple(VALIDATION_KEEP),
                     help="--safe: keep the validation vehicles on which the nominal gains complete the initial "
                          "segment ('initial') or every trial without a crash ('whole': writes *_whole.*), "
                          "under every evaluation seed")

@@ -15,7 +15,8 @@ Writes ``<results folder>/sensitivity[_<model>].{md,csv}``.
 
 Safe mode (robots, ``--safe``): a grid over the chance constraint (``min_survival``,
 ``survival_kappa``), the improvement constraint (``improve_kappa``), the survival-drop constraint
-(``survival_drop``), the safe set (``trust_radius``), the survival weight and the warm start, on
+(``survival_drop``), the safe set (``trust_radius``) and its best-measured centre (``best_margin``), the survival
+weight and the warm start, on
 validation vehicles drawn from the training box that complete the nominal initial segment with the
 nominal gains.  The chosen setting is the one with the highest validation final reward among those
 whose paired crash excess over Nominal plus one standard error is at most 2 percentage points (the
@@ -97,6 +98,17 @@ SAFE_GRID = (
     ("warm + improve 2", dict(improve_kappa=2.0), True),
     ("warm + improve 1 + trust 0.1", dict(improve_kappa=1.0, trust_radius=0.1), True),
     ("warm + improve 1 + drop 0, kappa 2", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=2.0), True),
+    # the safe set centred on the best measured gains ("best")
+    ("improve 1 + trust 0.05 + chance 0.9, kappa 1",
+     dict(improve_kappa=1.0, trust_radius=0.05, min_survival=0.9, survival_kappa=1.0), None),
+    ("trust 0.05 + best + chance 0.9, kappa 1",
+     dict(trust_radius=0.05, best_margin=0.0, min_survival=0.9, survival_kappa=1.0), None),
+    ("trust 0.1 + best + chance 0.8, kappa 1",
+     dict(trust_radius=0.1, best_margin=0.0, min_survival=0.8, survival_kappa=1.0), None),
+    ("improve 1 + trust 0.05 + best + chance 0.9, kappa 1",
+     dict(improve_kappa=1.0, trust_radius=0.05, best_margin=0.0, min_survival=0.9, survival_kappa=1.0), None),
+    ("improve 1 + trust 0.1 + best + chance 0.8, kappa 1",
+     dict(improve_kappa=1.0, trust_radius=0.1, best_margin=0.0, min_survival=0.8, survival_kappa=1.0), None),
 ) + tuple(  # the survival-drop constraint: drop x its kappa x the improvement constraint x the warm start
     (("warm + " if warm else "") + (f"improve {imp:g} + " if imp is not None else "") + f"drop {drop:g}, kappa {kap:g}",
      dict(survival_drop=drop, survival_kappa=kap, **({} if imp is None else dict(improve_kappa=imp))), warm or None)
@@ -243,14 +255,14 @@ def safe_grid(cfg, system, models, root: Path, seeds, n_val: int, only=None, edg
         excess = crash_excess(st, nominal)
         rows.append(dict(setting=label, min_survival=search.min_survival, survival_kappa=search.survival_kappa,
                          trust_radius=search.trust_radius, improve_kappa=search.improve_kappa,
-                         survival_drop=search.survival_drop,
+                         survival_drop=search.survival_drop, best_margin=search.best_margin,
                          survival_weight=search.survival_weight, warm_start=warm, **_fmt(st),
                          **{"crash excess over Nominal (points ± SE)": "{:+.1f} ± {:.1f}".format(*excess)},
                          **spread))
         print(f"[safe] {label}: {_fmt(st)} excess {excess} {spread} ({time.time() - t0:.0f} s)", flush=True)
     best = choose_safe(stats, nominal)
     rows.append(dict(setting="Nominal", min_survival="-", survival_kappa="-", trust_radius="-", improve_kappa="-",
-                     survival_drop="-", survival_weight="-", warm_start="-", **_fmt(nominal)))
+                     survival_drop="-", best_margin="-", survival_weight="-", warm_start="-", **_fmt(nominal)))
     for i, r in enumerate(rows):
         r["chosen"] = "<-" if i == best else ""
     bad, total = (sum(c[j] for c in checks) for j in (0, 1))

@@ -27,7 +27,7 @@ from flax import struct
 
 from occam_jax.filter import Belief, innovation_distance, masked_update
 from occam_jax.model import OccamModel, reset_priors
-from occam_jax.search import AdaptInfo, SearchConfig, SearchHyper, check_survival, reward_moments, search
+from occam_jax.search import AdaptInfo, SearchConfig, SearchHyper, best_centred, check_survival, reward_moments, search
 from occam_jax.system import Context
 
 __all__ = ["AdaptInfo", "Adapter", "NominalAdapter", "OccamAdapter", "OccamState", "context_only", "gains_in_box",
@@ -64,6 +64,7 @@ class OccamState:
     previous: jax.Array  # (K, G) ring buffer of previously run normalised gains
     previous_valid: jax.Array  # (K,) bool
     previous_safe: jax.Array  # (K,) bool: those gains ran without a crash (the safe set's centres)
+    previous_reward: jax.Array  # (K,) measured reward r . y_scaled of those gains
     n_previous: jax.Array  # () int32, gains written into the ring buffer so far
     replay_phi: jax.Array  # (R, B, M) features of past observations (for replay)
     replay_y: jax.Array  # (R, M)
@@ -100,6 +101,7 @@ class OccamAdapter:
             previous=jnp.zeros((K, c.gain_dim)),
             previous_valid=jnp.zeros((K,), bool),
             previous_safe=jnp.zeros((K,), bool),
+            previous_reward=jnp.zeros((K,)),
             n_previous=jnp.zeros((), jnp.int32),
             replay_phi=jnp.zeros((R, c.n_bases, c.n_metrics)),
             replay_y=jnp.zeros((R, c.n_metrics)),
@@ -115,11 +117,13 @@ class OccamAdapter:
     def propose(self, state: OccamState, context: Context, key):
         task, latent, _ = self.encode(state, context)
         beta = self.hyper.beta(state.trial)
-        anchors, anchor_ok = state.previous, state.previous_safe
+        previous_valid, anchor_ok = best_centred(state.previous_valid, state.previous_safe, state.previous_reward,
+                                                 self.hyper.best_margin)
+        anchors = state.previous
         if self.first_gains is not None:  # the warm-start gains are a safe-set centre too
             anchors = jnp.concatenate([anchors, jnp.asarray(self.first_gains, anchors.dtype)[None]])
             anchor_ok = jnp.concatenate([anchor_ok, jnp.ones((1,), bool)])
-        gains, info = search(self.model, state.belief, task, latent, state.previous, state.previous_valid, beta,
+        gains, info = search(self.model, state.belief, task, latent, state.previous, previous_valid, beta,
                              key, self.search, self.hyper, anchors, anchor_ok, state.previous_safe)
         if self.first_gains is not None:
             first = state.trial == 0
@@ -141,6 +145,7 @@ class OccamAdapter:
         ok = jnp.asarray(valid, bool) & gains_ok & _all_finite(y, phi)
         survived = ok & self._survived(metrics_raw)
         y = jnp.where(jnp.isfinite(y), y, 0.0)
+        measured = jnp.dot(jnp.asarray(m.config.cost_weights, y.dtype), y)
         phi = jnp.where(jnp.isfinite(phi), phi, 0.0)
         ok = ok & (innovation_distance(state.belief, phi, y, m.Q(), m.R()) <= self.innovation_gate)
         belief = state.belief
@@ -156,6 +161,7 @@ class OccamAdapter:
             previous=state.previous.at[slot].set(jnp.where(gains_ok, g, state.previous[slot])),
             previous_valid=state.previous_valid.at[slot].set(state.previous_valid[slot] | gains_ok),
             previous_safe=state.previous_safe.at[slot].set(jnp.where(gains_ok, survived, state.previous_safe[slot])),
+            previous_reward=state.previous_reward.at[slot].set(jnp.where(gains_ok, measured, state.previous_reward[slot])),
             n_previous=state.n_previous + gains_ok.astype(jnp.int32),
             replay_phi=state.replay_phi.at[r_slot].set(jnp.where(ok, phi, state.replay_phi[r_slot])),
             replay_y=state.replay_y.at[r_slot].set(jnp.where(ok, y, state.replay_y[r_slot])),

@@ -34,6 +34,15 @@ radius around gains already run without a crash (and the warm-start gains), so t
 starts at known-safe gains and grows with every safe observation; with no safe gains yet they
 cover the whole box.
 
+Best-measured centre (``best_margin`` finite, with the safe set): the safe set's centres and the previous
+optima among the candidates are only the gains that ran without a crash and whose *measured* reward
+(r . y of the metrics observed with them) lies within ``best_margin`` of the best measured so far (with
+a warm start, the warm-start gains stay a centre).  Without it the safe set grows from every gain run
+without a crash, so a model that keeps predicting improvements in one direction can walk the gains
+step by step away from what worked, each step measured worse than the last; with it every proposal
+stays within the trust radius of what the robot measured best (a trust region re-centred on the best
+observation).  ``best_margin = inf`` switches it off; with nothing survived yet it is inactive.
+
 Candidates are ``n_samples`` uniform draws plus the previous optima and jittered copies of them
 (a fixed-size ring buffer keeps shapes static).  Optionally the best ``refine_top_k`` candidates
 are refined by projected gradient ascent on the same score through the differentiable model.
@@ -46,7 +55,7 @@ then evaluates them once for the whole batch instead of once per robot; the unif
 robot's own block are scored separately for that reason.  Unbatched, the option changes nothing.
 
 The numbers that a sensitivity grid varies (``beta0``, ``beta_step``, ``survival_weight``,
-``min_survival``, ``survival_kappa``, ``trust_radius``, ``improve_kappa``, ``survival_drop``) travel as
+``min_survival``, ``survival_kappa``, ``trust_radius``, ``improve_kappa``, ``survival_drop``, ``best_margin``) travel as
 traced arrays (:class:`SearchHyper`), so one compiled program serves a whole grid; the sizes stay static (:class:`SearchConfig`).
 """
 from __future__ import annotations
@@ -63,7 +72,7 @@ from occam_jax.filter import Belief
 from occam_jax.model import OccamModel
 
 _HYPER_FIELDS = ("beta0", "beta_step", "survival_weight", "min_survival", "survival_kappa", "trust_radius",
-                 "improve_kappa", "survival_drop")
+                 "improve_kappa", "survival_drop", "best_margin")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +92,7 @@ class SearchConfig:
     trust_radius: float = 1.0  # safe set: uniform candidates within this L-inf radius of gains run safely; 1 = off
     improve_kappa: float = -math.inf  # safe mode: posterior stds by which a candidate must beat the incumbent
     survival_drop: float = math.inf  # safe mode: most P(survive) a candidate may lose against the incumbent; inf = off
+    best_margin: float = math.inf  # safe set: centres only within this measured reward of the best measured; inf = off
     shared_candidates: bool = False  # under vmap: the batch's first key draws everyone's uniform candidates
     score_chunk: int = 256  # uniform candidates scored per step of a loop (0 = all at once)
 
@@ -96,6 +106,8 @@ class SearchConfig:
             raise ValueError(f"improve_kappa must be a number or -inf (off), got {self.improve_kappa}")
         if math.isnan(self.survival_drop) or self.survival_drop < 0.0:
             raise ValueError(f"survival_drop must be >= 0 or inf (off), got {self.survival_drop}")
+        if math.isnan(self.best_margin) or self.best_margin < 0.0:
+            raise ValueError(f"best_margin must be >= 0 or inf (off), got {self.best_margin}")
         if not 0.0 < self.trust_radius <= 1.0:
             raise ValueError(f"trust_radius must lie in (0, 1], got {self.trust_radius}")
         if self.shared_candidates and self.trust_radius < 1.0:
@@ -104,14 +116,14 @@ class SearchConfig:
 
     @property
     def safe_mode(self) -> bool:
-        """Whether the chance constraint, an incumbent constraint or the safe set is on."""
+        """Whether the chance constraint, an incumbent constraint, the safe set or its best-measured centre is on."""
         return (self.min_survival > 0.0 or self.trust_radius < 1.0 or self.improve_kappa > -math.inf
-                or self.survival_drop < math.inf)
+                or self.survival_drop < math.inf or self.best_margin < math.inf)
 
     def paper(self) -> "SearchConfig":
         """The same search with the safe mode off: the paper's method (every constraint and the safe set off)."""
         return dataclasses.replace(self, min_survival=0.0, survival_kappa=0.0, trust_radius=1.0,
-                                   improve_kappa=-math.inf, survival_drop=math.inf)
+                                   improve_kappa=-math.inf, survival_drop=math.inf, best_margin=math.inf)
 
     @property
     def n_candidates(self) -> int:
@@ -138,6 +150,7 @@ class SearchHyper:
     trust_radius: jax.Array
     improve_kappa: jax.Array
     survival_drop: jax.Array
+    best_margin: jax.Array
 
     def beta(self, trial):
         return self.beta0 + self.beta_step * jnp.asarray(trial, jnp.float32)
@@ -276,6 +289,22 @@ def _score_chunked(model, belief, task, latent, beta, gains_unit, hyper: SearchH
         rest = _score(model, belief, task, latent, beta, gains_unit[n_blocks * chunk:], hyper, inc)
         out = [jnp.concatenate([o, r]) for o, r in zip(out, rest)]
     return tuple(out)
+
+
+def near_best(measured, known, margin):
+    """(K,) bool: the ``known`` (K,) previous gains whose measured reward ``measured`` (K,) lies within ``margin``
+    of the best known one (every known gain when ``margin`` is inf)."""
+    best = jnp.max(jnp.where(known, measured, -jnp.inf))
+    return known & (measured >= best - margin)
+
+
+def best_centred(previous_valid, previous_safe, measured, margin):
+    """The previous gains the search may use with the best-measured centre (``margin``, see the module docstring):
+    (candidate validity (K,), safe-set centres (K,)).  Unchanged when ``margin`` is inf or nothing survived yet."""
+    known = previous_valid & previous_safe
+    near = near_best(measured, known, margin)
+    restrict = jnp.any(known) & (margin < jnp.inf)
+    return jnp.where(restrict, near, previous_valid), jnp.where(restrict, near, previous_safe)
 
 
 def incumbent(model, belief, phi_previous, known, hyper: SearchHyper):

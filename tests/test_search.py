@@ -8,7 +8,8 @@ import pytest
 
 from occam_jax.filter import Belief
 from occam_jax.model import ModelConfig, Scalers, init_model
-from occam_jax.search import (SearchConfig, _score, candidates, check_survival, objective_weights, reward_moments, search,
+from occam_jax.search import (SearchConfig, _score, best_centred, candidates, check_survival, near_best, objective_weights,
+                              reward_moments, search,
                               select)
 
 B, M, G = 4, 3, 2
@@ -446,3 +447,56 @@ def test_improve_kappa_is_checked():
     with pytest.raises(ValueError, match="improve_kappa"):
         SearchConfig(improve_kappa=float("nan"))
     assert SearchConfig(improve_kappa=1.0).safe_mode and not SearchConfig(improve_kappa=1.0).paper().safe_mode
+
+
+def test_near_best_keeps_the_known_gains_within_the_margin_of_the_best_measured():
+    measured = jnp.asarray([1.0, 3.0, 2.5, 5.0, 2.9])
+    known = jnp.asarray([True, True, True, False, True])  # index 3 (the highest) crashed
+    np.testing.assert_array_equal(near_best(measured, known, 0.0), [False, True, False, False, False])
+    np.testing.assert_array_equal(near_best(measured, known, 0.2), [False, True, False, False, True])
+    np.testing.assert_array_equal(near_best(measured, known, jnp.inf), known)
+    valid = jnp.asarray([True, True, True, True, False])
+    cand, centres = best_centred(valid, known, measured, 0.0)
+    np.testing.assert_array_equal(cand, [False, True, False, False, False])
+    np.testing.assert_array_equal(centres, cand)
+    cand, centres = best_centred(valid, known, measured, jnp.inf)  # off: unchanged
+    np.testing.assert_array_equal(cand, valid)
+    np.testing.assert_array_equal(centres, known)
+    cand, centres = best_centred(valid, jnp.zeros(5, bool), measured, 0.0)  # nothing survived: unchanged
+    np.testing.assert_array_equal(cand, valid)
+
+
+def _walk(best_margin, n_trials=12, radius=0.05):
+    """The toy model predicts reward g0 (higher is always better); the robot measures -(g0 - 0.3)^2, best at the
+    start g0 = 0.3.  Returns the gains run and their measured rewards."""
+    hyper = dataclasses.replace(_SIZES, trust_radius=radius, best_margin=best_margin).hyper()
+    belief = Belief(jnp.ones(2), jnp.zeros((2, 2)))
+    run = [jnp.asarray([0.3, 0.5])]
+    for k in range(n_trials):
+        prev = jnp.zeros((32, 2)).at[:len(run)].set(jnp.stack(run))
+        ran = jnp.arange(32) < len(run)  # every gain run survived
+        measured = jnp.zeros(32).at[:len(run)].set(-(jnp.stack(run)[:, 0] - 0.3) ** 2)
+        valid, centres = best_centred(ran, ran, measured, hyper.best_margin)
+        g, _ = _jit_known_search(hyper, prev, valid, ran, jax.random.PRNGKey(k), belief, prev, centres)
+        run.append(g)
+    return np.asarray(jnp.stack(run))
+
+
+def test_best_measured_centre_stops_a_walk_that_the_model_keeps_predicting_better():
+    """Without the best-measured centre the safe set grows from every gain run, so the search walks g0 up by up
+    to the radius per trial although each step measures worse; with it every proposal stays within the radius
+    of the best measured gains (the start)."""
+    free = _walk(jnp.inf)
+    assert free[-1, 0] > 0.3 + 4 * 0.05
+    centred = _walk(0.0)
+    assert np.all(np.abs(centred - centred[0]).max(-1) <= 0.05 + 1e-6)
+    assert centred[1:, 0].min() > 0.3  # it still tries the direction the model prefers
+
+
+def test_best_margin_is_part_of_the_safe_mode():
+    cfg = SearchConfig(trust_radius=0.05, best_margin=0.0)
+    assert cfg.safe_mode and not cfg.paper().safe_mode and cfg.paper().best_margin == float("inf")
+    assert SearchConfig(best_margin=0.0).safe_mode
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="best_margin"):
+            SearchConfig(best_margin=bad)

@@ -167,11 +167,12 @@ CONFIGS = {
         # chosen on validation (results/quadrotor/sensitivity.md): constant mild risk aversion and the
         # nominal gains at trial 0 (validation 0.963 vs 0.761 without them).  Safe mode (docs/safety.md,
         # chosen over three training seeds on validation vehicles that the nominal gains fly throughout,
-        # by the paired crash-excess rule): candidates within 0.05 (normalised) of gains already flown
-        # without a crash and with P(survive) - 1 std >= 0.9, else the safest gains flown; survival at 10
+        # by the paired crash-excess rule): candidates within 0.1 (normalised) of the best-measured gains
+        # flown without a crash, predicted better than the best of them at one posterior std and with
+        # P(survive) - 1 std >= 0.8, else that incumbent again; survival at 10
         # reward units; search.paper() is the search without the safe mode.
-        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0, min_survival=0.9,
-                            survival_kappa=1.0, trust_radius=0.05),
+        search=SearchConfig(**_SEARCH, **linear_beta(-0.5, -0.5), survival_weight=10.0, min_survival=0.8,
+                            survival_kappa=1.0, trust_radius=0.1, best_margin=0.0, improve_kappa=1.0),
         warm_start=True,
         x_per_trial=4.0,
         x_label="flight time (s)",

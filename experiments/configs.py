@@ -276,8 +276,8 @@ PAPER_SYSTEM_OPTIONS = {"racecar": (("braking", "steer"), ("crash_rule", "final"
 PAPER_MINUTES: dict[str, dict[str, float]] = {
     "branin": {"dataset": 0.1, "train": 0.5, "train-nll": 0.5, "train-baselines": 0.6, "eval": 9.1},
     "hartmann": {"dataset": 0.1, "train": 0.4, "train-nll": 0.4, "train-baselines": 0.8, "eval": 3.9},
-    "racecar": {"dataset": 3.2, "train": 3.0, "train-nll": 4.4, "train-baselines": 11.6, "eval": 14.7,
-                "eval-ood": 9.4},
+    "racecar": {"dataset": 1.5, "train": 1.7, "train-nll": 2.4, "train-baselines": 5.1, "eval": 9.2,
+                "eval-ood": 3.7},
     "quadrotor": {"dataset": 12.8, "train": 6.8, "train-nll": 9.1, "train-baselines": 15.6, "eval": 11.4,
                   "eval-ood": 18.1},
     "quadruped": {"dataset": 17.8, "train": 1.4, "train-nll": 1.5, "train-baselines": 3.9, "eval": 132.0,

@@ -109,6 +109,8 @@ SAFE_GRID = (
      dict(improve_kappa=1.0, trust_radius=0.05, best_margin=0.0, min_survival=0.9, survival_kappa=1.0), None),
     ("improve 1 + trust 0.1 + best + chance 0.8, kappa 1",
      dict(improve_kappa=1.0, trust_radius=0.1, best_margin=0.0, min_survival=0.8, survival_kappa=1.0), None),
+    ("improve 2 + trust 0.1 + best + chance 0.8, kappa 1",
+     dict(improve_kappa=2.0, trust_radius=0.1, best_margin=0.0, min_survival=0.8, survival_kappa=1.0), None),
 ) + tuple(  # the survival-drop constraint: drop x its kappa x the improvement constraint x the warm start
     (("warm + " if warm else "") + (f"improve {imp:g} + " if imp is not None else "") + f"drop {drop:g}, kappa {kap:g}",
      dict(survival_drop=drop, survival_kappa=kap, **({} if imp is None else dict(improve_kappa=imp))), warm or None)

@@ -16,9 +16,10 @@ model without task features or history the basis network then evaluates them onc
 instead of once per robot (1,024 Branin robots: about 4x faster on a 2-core CPU).
 
 Safe mode (robots).  ``AdaptConfig(search=SearchConfig(min_survival=..., survival_kappa=...,
-trust_radius=..., improve_kappa=..., survival_drop=...))`` turns on the chance constraint on the
-predicted survival probability, the safe set around gains that already ran without a crash, and the
-improvement and survival-drop constraints against the best of those gains (``occam_jax.search``);
+trust_radius=..., best_margin=..., improve_kappa=..., survival_drop=...))`` turns on the chance constraint
+on the predicted survival probability, the safe set around gains that already ran without a crash (with
+``best_margin``, only around the best measured of them), and the improvement and survival-drop
+constraints against the best of those gains (``occam_jax.search``);
 the robots' validated settings are the ``search`` of ``experiments/configs.py``, and
 ``search.paper()`` is the paper's method.
 ``info`` reports ``safe_mode``, the predicted survival of the chosen gains and whether the
@@ -106,7 +107,8 @@ def _adapt(adapter: OccamAdapter, state: OccamState, observation: Observation, k
         predicted_survival=info.p_survive,
         fallback=info.fallback,
         safe_mode=((adapter.hyper.min_survival > 0) | (adapter.hyper.trust_radius < 1)
-                   | (adapter.hyper.improve_kappa > -jnp.inf) | (adapter.hyper.survival_drop < jnp.inf)),
+                   | (adapter.hyper.improve_kappa > -jnp.inf) | (adapter.hyper.survival_drop < jnp.inf)
+                   | (adapter.hyper.best_margin < jnp.inf)),
         score=info.score,
         beta=info.beta,
         gains_unit=new_unit,

@@ -143,7 +143,8 @@ def test_info_says_whether_the_safe_mode_is_on(tiny_branin):
     model, system = tiny_branin["model"], tiny_branin["system"]
     g, f = _robots(system, 1, jax.random.PRNGKey(0))
     for search in (SearchConfig(n_samples=64, n_previous=4, improve_kappa=1.0),
-                   SearchConfig(n_samples=64, n_previous=4, trust_radius=0.2)):
+                   SearchConfig(n_samples=64, n_previous=4, trust_radius=0.2),
+                   SearchConfig(n_samples=64, n_previous=4, trust_radius=0.2, best_margin=0.0)):
         for cfg, on in ((AdaptConfig(search=search), True), (AdaptConfig(search=search.paper()), False)):
             state = occam_jax.init_adapt_state(model, config=cfg)
             _, _, info = occam_jax.adapt_gains(model, state, _obs(model, g[0], f[0]), jax.random.PRNGKey(1), cfg)

@@ -500,3 +500,33 @@ def test_best_margin_is_part_of_the_safe_mode():
     for bad in (-1.0, float("nan")):
         with pytest.raises(ValueError, match="best_margin"):
             SearchConfig(best_margin=bad)
+
+
+def test_the_best_measured_centre_in_the_evaluation_loop():
+    """Toy robot: error (g - 0.5)^2, never crashes.  With ``best_margin = 0`` every proposal after the warm start
+    lies within the trust radius of the warm-start gains or of the gains with the lowest error measured before it."""
+    import dataclasses as dc
+
+    from occam_jax import adapters
+    from occam_jax.evaluate import evaluate
+    from occam_jax.model import init_model
+    from toys import SCALERS, SYSTEM, CountingSystem
+
+    @dc.dataclass(frozen=True)
+    class Bowl(CountingSystem):
+        def run_segment(self, params, gains, task, state, key):
+            return super().run_segment(params, gains, task, state, key)._replace(crashed=jnp.asarray(False))
+
+    system = Bowl(**{f.name: getattr(SYSTEM, f.name) for f in dc.fields(SYSTEM)})
+    cfg = ModelConfig.for_system(system, hidden=(8,), n_bases=3, encoder_hidden=(4,), latent_dim=2)
+    model = init_model(cfg, SCALERS, jax.random.PRNGKey(0))
+    radius = 0.08
+    search_cfg = SearchConfig(n_samples=64, n_previous=16, n_jitter=0, beta0=2.0, trust_radius=radius, best_margin=0.0)
+    ad = adapters.occam(model, search_cfg, first_gains=jnp.asarray([0.2]))
+    ep = evaluate(system, ad, np.full((4, 1), 0.5, np.float32), jnp.zeros((4, 0)), [0, 1], 12, progress=False)
+    g = np.asarray(ep.gains[..., 0]).reshape(-1, 12)  # (runs, T)
+    assert not np.asarray(ep.crashed).any()
+    for run in g:
+        for t in range(1, len(run)):
+            best = run[:t][np.argmin((run[:t] - 0.5) ** 2)]
+            assert min(abs(run[t] - best), abs(run[t] - 0.2)) <= radius + 1e-6

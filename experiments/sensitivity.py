@@ -98,19 +98,13 @@ SAFE_GRID = (
     ("warm + improve 2", dict(improve_kappa=2.0), True),
     ("warm + improve 1 + trust 0.1", dict(improve_kappa=1.0, trust_radius=0.1), True),
     ("warm + improve 1 + drop 0, kappa 2", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=2.0), True),
-    # the safe set centred on the best measured gains ("best")
     ("improve 1 + trust 0.05 + chance 0.9, kappa 1",
      dict(improve_kappa=1.0, trust_radius=0.05, min_survival=0.9, survival_kappa=1.0), None),
-    ("trust 0.05 + best + chance 0.9, kappa 1",
-     dict(trust_radius=0.05, best_margin=0.0, min_survival=0.9, survival_kappa=1.0), None),
-    ("trust 0.1 + best + chance 0.8, kappa 1",
-     dict(trust_radius=0.1, best_margin=0.0, min_survival=0.8, survival_kappa=1.0), None),
-    ("improve 1 + trust 0.05 + best + chance 0.9, kappa 1",
-     dict(improve_kappa=1.0, trust_radius=0.05, best_margin=0.0, min_survival=0.9, survival_kappa=1.0), None),
-    ("improve 1 + trust 0.1 + best + chance 0.8, kappa 1",
-     dict(improve_kappa=1.0, trust_radius=0.1, best_margin=0.0, min_survival=0.8, survival_kappa=1.0), None),
-    ("improve 2 + trust 0.1 + best + chance 0.8, kappa 1",
-     dict(improve_kappa=2.0, trust_radius=0.1, best_margin=0.0, min_survival=0.8, survival_kappa=1.0), None),
+) + tuple(  # the safe set centred on the best measured gains ("best"), with and without the improvement test
+    ((f"improve {imp:g} + " if imp else "") + f"trust {radius:g} + best + chance {p:g}, kappa 1",
+     dict(trust_radius=radius, best_margin=0.0, min_survival=p, survival_kappa=1.0,
+          **({"improve_kappa": imp} if imp else {})), None)
+    for imp, radius, p in ((None, 0.05, 0.9), (None, 0.1, 0.8), (1.0, 0.05, 0.9), (1.0, 0.1, 0.8), (2.0, 0.1, 0.8))
 ) + tuple(  # the survival-drop constraint: drop x its kappa x the improvement constraint x the warm start
     (("warm + " if warm else "") + (f"improve {imp:g} + " if imp is not None else "") + f"drop {drop:g}, kappa {kap:g}",
      dict(survival_drop=drop, survival_kappa=kap, **({} if imp is None else dict(improve_kappa=imp))), warm or None)

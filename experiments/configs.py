@@ -278,8 +278,8 @@ PAPER_MINUTES: dict[str, dict[str, float]] = {
     "hartmann": {"dataset": 0.1, "train": 0.4, "train-nll": 0.4, "train-baselines": 0.8, "eval": 3.9},
     "racecar": {"dataset": 1.5, "train": 1.7, "train-nll": 2.4, "train-baselines": 5.1, "eval": 9.2,
                 "eval-ood": 3.7},
-    "quadrotor": {"dataset": 12.8, "train": 6.8, "train-nll": 9.1, "train-baselines": 15.6, "eval": 11.4,
-                  "eval-ood": 18.1},
+    "quadrotor": {"dataset": 9.5, "train": 4.7, "train-nll": 5.4, "train-baselines": 7.8, "eval": 12.6,
+                  "eval-ood": 21.4},
     "quadruped": {"dataset": 17.8, "train": 1.4, "train-nll": 1.5, "train-baselines": 3.9, "eval": 132.0,
                   "eval-ood": 132.0},
 }

@@ -161,7 +161,8 @@ class OccamAdapter:
             previous=state.previous.at[slot].set(jnp.where(gains_ok, g, state.previous[slot])),
             previous_valid=state.previous_valid.at[slot].set(state.previous_valid[slot] | gains_ok),
             previous_safe=state.previous_safe.at[slot].set(jnp.where(gains_ok, survived, state.previous_safe[slot])),
-            previous_reward=state.previous_reward.at[slot].set(jnp.where(gains_ok, measured, state.previous_reward[slot])),
+            previous_reward=state.previous_reward.at[slot].set(
+                jnp.where(gains_ok, measured, state.previous_reward[slot])),
             n_previous=state.n_previous + gains_ok.astype(jnp.int32),
             replay_phi=state.replay_phi.at[r_slot].set(jnp.where(ok, phi, state.replay_phi[r_slot])),
             replay_y=state.replay_y.at[r_slot].set(jnp.where(ok, y, state.replay_y[r_slot])),

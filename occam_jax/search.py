@@ -55,8 +55,9 @@ then evaluates them once for the whole batch instead of once per robot; the unif
 robot's own block are scored separately for that reason.  Unbatched, the option changes nothing.
 
 The numbers that a sensitivity grid varies (``beta0``, ``beta_step``, ``survival_weight``,
-``min_survival``, ``survival_kappa``, ``trust_radius``, ``improve_kappa``, ``survival_drop``, ``best_margin``) travel as
-traced arrays (:class:`SearchHyper`), so one compiled program serves a whole grid; the sizes stay static (:class:`SearchConfig`).
+``min_survival``, ``survival_kappa``, ``trust_radius``, ``improve_kappa``, ``survival_drop``,
+``best_margin``) travel as traced arrays (:class:`SearchHyper`), so one compiled program serves a whole
+grid; the sizes stay static (:class:`SearchConfig`).
 """
 from __future__ import annotations
 

@@ -8,9 +8,8 @@ import pytest
 
 from occam_jax.filter import Belief
 from occam_jax.model import ModelConfig, Scalers, init_model
-from occam_jax.search import (SearchConfig, _score, best_centred, candidates, check_survival, near_best, objective_weights,
-                              reward_moments, search,
-                              select)
+from occam_jax.search import (SearchConfig, _score, best_centred, candidates, check_survival, near_best,
+                              objective_weights, reward_moments, search, select)
 
 B, M, G = 4, 3, 2
 

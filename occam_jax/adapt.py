@@ -106,9 +106,7 @@ def _adapt(adapter: OccamAdapter, state: OccamState, observation: Observation, k
         predicted_std=info.std_reward,
         predicted_survival=info.p_survive,
         fallback=info.fallback,
-        safe_mode=((adapter.hyper.min_survival > 0) | (adapter.hyper.trust_radius < 1)
-                   | (adapter.hyper.improve_kappa > -jnp.inf) | (adapter.hyper.survival_drop < jnp.inf)
-                   | (adapter.hyper.best_margin < jnp.inf)),
+        safe_mode=adapter.hyper.safe_mode,
         score=info.score,
         beta=info.beta,
         gains_unit=new_unit,

@@ -153,6 +153,12 @@ class SearchHyper:
     survival_drop: jax.Array
     best_margin: jax.Array
 
+    @property
+    def safe_mode(self) -> jax.Array:
+        """() bool, traced: :attr:`SearchConfig.safe_mode` for these numbers."""
+        return ((self.min_survival > 0.0) | (self.trust_radius < 1.0) | (self.improve_kappa > -jnp.inf)
+                | (self.survival_drop < jnp.inf) | (self.best_margin < jnp.inf))
+
     def beta(self, trial):
         return self.beta0 + self.beta_step * jnp.asarray(trial, jnp.float32)
 

@@ -529,3 +529,10 @@ def test_the_best_measured_centre_in_the_evaluation_loop():
         for t in range(1, len(run)):
             best = run[:t][np.argmin((run[:t] - 0.5) ** 2)]
             assert min(abs(run[t] - best), abs(run[t] - 0.2)) <= radius + 1e-6
+
+
+def test_traced_safe_mode_matches_the_config():
+    for cfg in (SearchConfig(), SearchConfig(min_survival=0.5), SearchConfig(trust_radius=0.2),
+                SearchConfig(improve_kappa=0.0), SearchConfig(survival_drop=0.0), SearchConfig(best_margin=0.0),
+                SearchConfig(trust_radius=0.1, best_margin=0.0, improve_kappa=1.0).paper()):
+        assert bool(cfg.hyper().safe_mode) == cfg.safe_mode

@@ -1,4 +1,7 @@
 """occam-jax: online controller-gain adaptation with meta-learned models (OCCAM), in JAX."""
+from occam_jax import cpu_linalg
+
+cpu_linalg.install_if_needed()  # before anything is lowered: jaxlib 0.10's batched LAPACK hangs on several CPU devices
 from occam_jax.adapt import AdaptConfig, Observation, adapt_gains, init_adapt_state, propose_gains
 from occam_jax.adapters import AdaptInfo, context_only, no_meta, nominal, occam
 from occam_jax.checkpoint import load_model, save_model

@@ -185,7 +185,7 @@ TWO_DEVICES = textwrap.dedent("""
 @pytest.mark.slow  # about 30 s; `make test-dist`
 def test_two_cpu_devices_of_one_process_give_the_one_device_numbers(tmp_path):
     # each device's GP solves are a batch of 4 (6, 6) x (6, K) solves, which jaxlib's LAPACK kernel splits
-    # into tasks on the intra-op thread pool that the two devices share (gp.one_matrix_per_call)
+    # into tasks on the intra-op thread pool that the two devices share (occam_jax.cpu_linalg)
     tests = os.path.dirname(os.path.abspath(__file__))
     out = tmp_path / "two.npz"
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")

@@ -14,13 +14,12 @@ follows); :func:`map_objective` is the negative log marginal likelihood plus Gam
 divided by the number of valid points, and :func:`fit_map` minimises it by Adam for a fixed
 number of steps.
 
-On several CPU devices of one process every Cholesky factorisation and triangular solve here factors
-or solves one matrix per LAPACK call, also under vmap (:func:`one_matrix_per_call`): jaxlib's batched
-CPU kernels can otherwise deadlock there.  On one device the batched kernels run as they are.
+On several CPU devices of one process the batched Cholesky factorisations and triangular solves here
+run one matrix per LAPACK call (``occam_jax.cpu_linalg``): jaxlib 0.10's batched CPU kernels can
+otherwise deadlock there.
 """
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -62,63 +61,6 @@ def matern52(x1, x2, lengthscale, outputscale):
 
 
 # ---------------------------------------------------------------------------------------
-# LAPACK one matrix at a time on several CPU devices of one process
-def shares_cpu_pool() -> bool:
-    """Whether this process drives several CPU devices (which share one XLA intra-op thread pool)."""
-    return jax.local_device_count() > 1 and jax.local_devices()[0].platform == "cpu"
-
-
-def one_matrix_per_call(f):
-    """``f`` whose vmap is a loop over the batch (``jax.custom_batching.sequential_vmap``) when
-    :func:`shares_cpu_pool`, so that every LAPACK custom call inside it gets one matrix; ``f`` otherwise.
-
-    jaxlib's CPU LAPACK kernels (0.10) split a batch of matrices worth more than about 2e5 flops into
-    tasks on the intra-op thread pool and block their own pool thread until the tasks are done.  Several
-    devices of one process running such calls at once can hold every pool thread (two devices on two
-    cores: each blocked thread waits for tasks queued behind the other) and the program never finishes.
-    One matrix per call runs inline.  The kernels call LAPACK one matrix at a time either way.
-    """
-    return jax.custom_batching.sequential_vmap(f) if shares_cpu_pool() else f
-
-
-def _potrf(A):
-    """``jnp.linalg.cholesky`` of A (N, N), one matrix per call."""
-    return one_matrix_per_call(jnp.linalg.cholesky)(A)
-
-
-def _trsm(a, b, lower: bool, trans: int):
-    """``jsl.solve_triangular`` of a (N, N), b (N,) or (N, K), one matrix per call (no gradient rule)."""
-    return one_matrix_per_call(partial(jsl.solve_triangular, lower=lower, trans=trans))(a, b)
-
-
-def solve_triangular(a, b, lower: bool = False, trans: int = 0):
-    """``jax.scipy.linalg.solve_triangular(a, b, lower=lower, trans=trans)`` for a (N, N) and b (N,) or
-    (N, K); one matrix per LAPACK call under vmap, its gradient too, when :func:`shares_cpu_pool`."""
-    if not shares_cpu_pool():
-        return jsl.solve_triangular(a, b, lower=lower, trans=trans)
-    return _solve_per_matrix(a, b, lower, trans)
-
-
-@partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _solve_per_matrix(a, b, lower, trans):
-    return _trsm(a, b, lower, trans)
-
-
-def _solve_fwd(a, b, lower, trans):
-    return _trsm(a, b, lower, trans), (a, b)
-
-
-def _solve_bwd(lower, trans, res, g):
-    def vjp(a, b, g):
-        return jax.vjp(partial(jsl.solve_triangular, lower=lower, trans=trans), a, b)[1](g)
-
-    return one_matrix_per_call(vjp)(*res, g)
-
-
-_solve_per_matrix.defvjp(_solve_fwd, _solve_bwd)
-
-
-# ---------------------------------------------------------------------------------------
 # Cholesky with a compact reverse-mode rule
 @jax.custom_vjp
 def cholesky(A):
@@ -128,18 +70,18 @@ def cholesky(A):
     ``A_bar = sym(L^-T Phi(L^T L_bar) L^-1)`` (Phi: lower triangle, half diagonal; Murray 2016),
     two triangular solves instead of the generic rule's much larger graph (faster to compile).
     """
-    return _potrf(A)
+    return jnp.linalg.cholesky(A)
 
 
 def _cholesky_fwd(A):
-    L = _potrf(A)
+    L = jnp.linalg.cholesky(A)
     return L, L
 
 
 def _cholesky_bwd(L, L_bar):
     P = jnp.tril(L.T @ L_bar)
     P = P - 0.5 * jnp.diag(jnp.diagonal(P))
-    S = _trsm(L, _trsm(L, P, True, 1).T, True, 1).T
+    S = jsl.solve_triangular(L, jsl.solve_triangular(L, P, lower=True, trans=1).T, lower=True, trans=1).T
     return (0.5 * (S + S.T),)
 
 
@@ -168,7 +110,7 @@ def condition(K, residual, noise, mask) -> Posterior:
     ``y - m(x)`` (N,); padded rows (``mask=False``) are ignored."""
     L = cholesky(masked_gram(K, noise, mask))
     r = jnp.where(mask, residual, 0.0)
-    alpha = solve_triangular(L.T, solve_triangular(L, r, lower=True), lower=False)
+    alpha = jsl.solve_triangular(L.T, jsl.solve_triangular(L, r, lower=True), lower=False)
     return Posterior(L, alpha, mask)
 
 
@@ -180,7 +122,7 @@ def predict(post: Posterior, K_cross, k_diag):
     """
     Kc = jnp.where(post.mask[:, None], K_cross, 0.0)
     mean = Kc.T @ post.alpha
-    v = solve_triangular(post.chol, Kc, lower=True)
+    v = jsl.solve_triangular(post.chol, Kc, lower=True)
     var = k_diag - jnp.sum(v**2, 0)
     return mean, jnp.maximum(var, 1e-12)
 
@@ -238,8 +180,8 @@ def gaussian_kl(mean_q, cov_q, mean_p, cov_p):
     Lq = cholesky(cov_q)
     Lp = cholesky(cov_p)
     k = mean_q.shape[0]
-    A = solve_triangular(Lp, Lq, lower=True)  # Lp^-1 Lq: tr(Sp^-1 Sq) = |A|_F^2
-    d = solve_triangular(Lp, mean_p - mean_q, lower=True)
+    A = jsl.solve_triangular(Lp, Lq, lower=True)  # Lp^-1 Lq: tr(Sp^-1 Sq) = |A|_F^2
+    d = jsl.solve_triangular(Lp, mean_p - mean_q, lower=True)
     logdet = 2.0 * (jnp.sum(jnp.log(jnp.diagonal(Lp))) - jnp.sum(jnp.log(jnp.diagonal(Lq))))
     return 0.5 * (jnp.sum(A**2) + d @ d - k + logdet)
 

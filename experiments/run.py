@@ -489,7 +489,7 @@ def main(argv=None) -> int:
         only = list(PAPER_ROWS.get(args.system, ())) or None
     if args.stage == "paper" and distributed.is_main():
         print(paper_estimate(args.system))
-    elapsed = {}
+    elapsed, run_index = {}, None
     try:
         for stage in stages:
             t0 = time.time()
@@ -511,26 +511,33 @@ def main(argv=None) -> int:
             elapsed[stage] = round(time.time() - t0, 1)
             if len(stages) > 1:
                 print(f"[{stage}] stage done in {elapsed[stage]:.0f} s")
+                if distributed.is_main():  # after every stage: an interrupted run keeps its finished stages' times
+                    run_index = record_timings(root, args.stage, elapsed, run_index)
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         print(f"hint: results folder {root}; `python -m experiments.run all --system {args.system} --results "
               f"{args.results}` makes every stage, `--fresh` starts it anew", file=sys.stderr)
         return 2
-    if len(stages) > 1 and distributed.is_main():
-        record_timings(root, args.stage, elapsed)
     return 0
 
 
-def record_timings(root: Path, command: str, elapsed: dict) -> None:
-    """Append this run's seconds per stage to ``root/timings.json`` (a resumed run's stages that
-    found their outputs take seconds; every run is kept, in order)."""
+def record_timings(root: Path, command: str, elapsed: dict, run_index: int | None = None) -> int:
+    """Write this run's seconds per stage so far to ``root/timings.json``: a new entry when
+    ``run_index`` is None, else entry ``run_index`` replaced (a resumed run's stages that found their
+    outputs take seconds; every run is kept, in order). Returns the entry's index."""
     path = root / "timings.json"
     try:
         runs = json.loads(path.read_text()) if path.exists() else []
     except json.JSONDecodeError:  # a damaged record: keep this run's times rather than fail after the work
         runs = []
-    runs.append(dict(command=command, commit=commit_label(), stages=elapsed, total_s=round(sum(elapsed.values()), 1)))
+    entry = dict(command=command, commit=commit_label(), stages=dict(elapsed), total_s=round(sum(elapsed.values()), 1))
+    if run_index is None or run_index >= len(runs):
+        runs.append(entry)
+        run_index = len(runs) - 1
+    else:
+        runs[run_index] = entry
     path.write_text(json.dumps(runs, indent=1))
+    return run_index
 
 
 def paper_estimate(system: str) -> str:

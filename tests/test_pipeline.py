@@ -195,3 +195,16 @@ def test_paper_prints_an_estimate_for_every_system_of_make_paper():
         line = run.paper_estimate(name)
         assert f"about {sum(PAPER_MINUTES[name].values()):.0f} min" in line and "eval" in line
     assert "no measured" in run.paper_estimate("rocket")
+
+
+def test_stage_times_are_kept_after_every_stage(tmp_path):
+    # an interrupted run keeps the times of the stages it finished; a later run gets its own entry
+    from experiments.run import record_timings
+
+    first = record_timings(tmp_path, "paper", {"dataset": 10.0})
+    assert record_timings(tmp_path, "paper", {"dataset": 10.0, "train": 5.0}, first) == first
+    second = record_timings(tmp_path, "paper", {"dataset": 0.1})
+    runs = __import__("json").loads((tmp_path / "timings.json").read_text())
+    assert (first, second) == (0, 1) and len(runs) == 2
+    assert runs[0]["stages"] == {"dataset": 10.0, "train": 5.0} and runs[0]["total_s"] == 15.0
+    assert runs[1]["stages"] == {"dataset": 0.1}

@@ -74,6 +74,8 @@ def test_requested_cpu_devices_are_read_from_the_flags(flags, devices):
     assert cpu_linalg.needed(flags) == (devices > 1 and cpu_linalg.jaxlib_version() < cpu_linalg.FIXED_IN)
 
 
-def test_one_device_keeps_jaxs_own_lowering():
-    # the test process runs one CPU device: nothing is re-registered
-    assert cpu_linalg.requested_cpu_devices() == 1 and not cpu_linalg.installed()
+def test_the_guard_is_in_place_exactly_when_needed():
+    # the tests run on JAX's one CPU device, where nothing is re-registered
+    assert cpu_linalg.installed() == cpu_linalg.needed()
+    if cpu_linalg.requested_cpu_devices() == 1:
+        assert not cpu_linalg.installed()

@@ -118,8 +118,7 @@ class SearchConfig:
     @property
     def safe_mode(self) -> bool:
         """Whether the chance constraint, an incumbent constraint, the safe set or its best-measured centre is on."""
-        return (self.min_survival > 0.0 or self.trust_radius < 1.0 or self.improve_kappa > -math.inf
-                or self.survival_drop < math.inf or self.best_margin < math.inf)
+        return bool(_safe_mode(self))
 
     def paper(self) -> "SearchConfig":
         """The same search with the safe mode off: the paper's method (every constraint and the safe set off)."""
@@ -156,11 +155,17 @@ class SearchHyper:
     @property
     def safe_mode(self) -> jax.Array:
         """() bool, traced: :attr:`SearchConfig.safe_mode` for these numbers."""
-        return ((self.min_survival > 0.0) | (self.trust_radius < 1.0) | (self.improve_kappa > -jnp.inf)
-                | (self.survival_drop < jnp.inf) | (self.best_margin < jnp.inf))
+        return _safe_mode(self)
 
     def beta(self, trial):
         return self.beta0 + self.beta_step * jnp.asarray(trial, jnp.float32)
+
+
+def _safe_mode(h):
+    """Whether any constraint or the safe set is on, for a :class:`SearchConfig` (Python floats: a bool)
+    or a :class:`SearchHyper` (traced: a () bool array)."""
+    return ((h.min_survival > 0.0) | (h.trust_radius < 1.0) | (h.improve_kappa > -math.inf)
+            | (h.survival_drop < math.inf) | (h.best_margin < math.inf))
 
 
 class AdaptInfo(NamedTuple):

@@ -265,23 +265,31 @@ PAPER_ROW_BETA = {"branin": (("OCCAM (NLL loss)", 2.0, -0.5), ("F-PACOH", 2.0, -
 PAPER_SYSTEM_OPTIONS = {"racecar": (("braking", "steer"), ("crash_rule", "final"))}
 
 
+# The quadruped's paper protocol runs one evaluation seed per trained model (3 runs per robot and
+# command and row, one per training seed; 360 per row): its evaluation is the costliest stage of
+# `make paper` (about 50 min per test set with three seeds on two CPU devices), and in the three-seed
+# run (641c2cd, docs/results.md) the seeds were nearly copies for the safe-mode rows (Nominal, OCCAM,
+# context-only, no-meta: 95-97 % of robot-command pairs gave the same rewards on all three).  For
+# LK-GP, Reptile and the paper search the seeds differ (5-6 % the same); seed 0 alone moved their
+# final reward by up to 0.08 and their crash rate by up to 4 points from the three-seed means, the
+# price of the cut for those rows.  The other robots keep their configs' seeds.
+PAPER_EVAL_SEEDS = {"quadruped": (0,)}
+
+
 # minutes per stage of `python -m experiments.run paper --system <name>` from scratch on the project's
-# 2-core CPU, each measured while one or two other heavy jobs shared it (docs/results.md); `paper` prints
-# them as its estimate.  The quadruped's evaluation is extrapolated from 13 of its 25 method x
-# training-seed evaluations (318 s each on average); the others are measured whole.  The robots'
-# out-of-distribution evaluations (eval-ood): the race car's and the quadrotor's measured (one CPU
-# device), the quadruped's the same as its in-distribution one (the same 360 runs).  On one JAX CPU
-# device; `make paper` runs on one per core (the evaluation of a 64-robot quadruped batch: 1.98x as fast
-# on two devices as on one).
+# 2-core CPU with one JAX CPU device per core, as `make paper` runs it (docs/results.md); `paper`
+# prints them as its estimate.  The race car's and the quadruped's were measured on two devices (the
+# quadruped's evaluations with three seeds, a third of that here); Branin's, Hartmann's and the
+# quadrotor's on one device, while other jobs shared the CPU.
 PAPER_MINUTES: dict[str, dict[str, float]] = {
     "branin": {"dataset": 0.1, "train": 0.5, "train-nll": 0.5, "train-baselines": 0.6, "eval": 9.1},
     "hartmann": {"dataset": 0.1, "train": 0.4, "train-nll": 0.4, "train-baselines": 0.8, "eval": 3.9},
-    "racecar": {"dataset": 1.5, "train": 1.7, "train-nll": 2.4, "train-baselines": 5.1, "eval": 9.2,
-                "eval-ood": 3.7},
+    "racecar": {"dataset": 1.8, "train": 3.1, "train-nll": 3.1, "train-baselines": 4.6, "eval": 8.1,
+                "eval-ood": 8.9},
     "quadrotor": {"dataset": 9.5, "train": 4.7, "train-nll": 5.4, "train-baselines": 7.8, "eval": 12.6,
                   "eval-ood": 21.4},
-    "quadruped": {"dataset": 17.8, "train": 1.4, "train-nll": 1.5, "train-baselines": 3.9, "eval": 132.0,
-                  "eval-ood": 132.0},
+    "quadruped": {"dataset": 5.3, "train": 0.7, "train-nll": 0.7, "train-baselines": 1.8, "eval": 22.7,
+                  "eval-ood": 16.4},
 }
 
 
@@ -293,7 +301,7 @@ def with_system_options(cfg: ExperimentConfig, options) -> ExperimentConfig:
 def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
     """``cfg`` under the paper's protocol (dataset and training: ``PAPER_DATA``, ``PAPER_TRAIN``; beta
     schedule: ``PAPER_BETA`` over the new trial count; OCCAM's phase-2 loss: ``PAPER_OCCAM_LOSS``; system
-    options: ``PAPER_SYSTEM_OPTIONS``)."""
+    options: ``PAPER_SYSTEM_OPTIONS``; evaluation seeds: ``PAPER_EVAL_SEEDS``)."""
     cfg = with_system_options(cfg, PAPER_SYSTEM_OPTIONS.get(cfg.system, ()))
     if cfg.system in PAPER_TRIALS:
         n, s = PAPER_TRIALS[cfg.system], cfg.search
@@ -306,7 +314,8 @@ def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
                           points_per_task=points, train=train,
                           row_beta=PAPER_ROW_BETA.get(cfg.system, ()),
                           occam_loss=PAPER_OCCAM_LOSS.get(cfg.system, cfg.occam_loss))
-    return cfg.scaled(test_set="in_distribution", train_seeds=tuple(range(3)))
+    return cfg.scaled(test_set="in_distribution", train_seeds=tuple(range(3)),
+                      seeds=PAPER_EVAL_SEEDS.get(cfg.system, cfg.seeds))
 
 
 def get_config(system: str, smoke: bool = False, protocol: str = "default") -> ExperimentConfig:

@@ -546,8 +546,7 @@ def paper_estimate(system: str) -> str:
     if not minutes:
         return f"[paper] {system}: no measured stage times to estimate from"
     parts = ", ".join(f"{k} {v:g}" for k, v in minutes.items())
-    return (f"[paper] {system}: about {sum(minutes.values()):.0f} min on one device of a shared 2-core CPU "
-            f"({parts} min); one device per core halved the quadruped's evaluation")
+    return (f"[paper] {system}: about {sum(minutes.values()):.0f} min on the 2-core CPU ({parts} min)")
 
 
 if __name__ == "__main__":

@@ -154,6 +154,8 @@ def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
     assert get_config("hartmann").occam_loss == get_config("branin", protocol="paper").occam_loss == "mse"
     robot = get_config("racecar", protocol="paper")
     assert robot.test_set == "in_distribution" and len(robot.train_seeds) >= 3
+    # the quadruped runs one evaluation seed per trained model; the other robots keep their configs'
+    assert get_config("quadruped", protocol="paper").seeds == (0,) and robot.seeds == get_config("racecar").seeds
     # the car under the original code's braking and crash rules; the default keeps the project's
     car, default_car = run.system_of(robot), run.system_of(get_config("racecar"))
     assert (car.braking, car.crash_rule) == ("steer", "final")

@@ -9,7 +9,7 @@ import pytest
 
 import occam_jax
 from occam_jax import AdaptConfig, Context, Observation, adapters
-from occam_jax.evaluate import compile_count, episode_keys, evaluate
+from occam_jax.evaluate import compile_count, episode_keys, evaluate, physics_programs
 from occam_jax.model import ModelConfig, init_model
 from occam_jax.search import SearchConfig
 from toys import SCALERS, SYSTEM
@@ -122,18 +122,25 @@ def test_innovation_gate_skips_outliers_only():
     assert not np.allclose(ungated.belief.cov, state.belief.cov)  # off by default
 
 
-def test_a_sensitivity_grid_compiles_one_program():
+def test_a_sensitivity_grid_compiles_one_set_of_programs():
+    """Other traced search settings, another seed's model and an uneven last chunk re-use the
+    programs of the first evaluation: nothing new compiles."""
     model = _model()
     params, tasks = np.full((3, 1), 0.5, np.float32), jnp.zeros((3, 0))
+    evaluate(SYSTEM, adapters.occam(model, SEARCH), params, tasks, [0, 1], 4, chunk=4, progress=False)
     before = compile_count()
     for b0, step, w in [(0.0, 0.0, 0.0), (1.0, -0.1, 0.0), (-1.0, 0.2, 0.0), (2.0, -0.3, 0.0)]:
         search = dataclasses.replace(SEARCH, beta0=b0, beta_step=step, survival_weight=w)
         evaluate(SYSTEM, adapters.occam(model, search), params, tasks, [0, 1], 4, chunk=4, progress=False)
     evaluate(SYSTEM, adapters.occam(_model(1), SEARCH), params, tasks, [0, 1], 4, chunk=4, progress=False)  # a new seed
-    assert compile_count() - before == 1
     # an uneven last chunk (6 runs in chunks of 4) is padded: still no new program
     evaluate(SYSTEM, adapters.occam(model, SEARCH), params, tasks, [0, 1], 4, chunk=4, progress=False)
-    assert compile_count() - before == 1
+    assert compile_count() == before
+    # another adapter kind compiles only its own programs: the physics is shared
+    physics = lambda: sum(f._cache_size() for f in physics_programs(SYSTEM))  # noqa: E731
+    compiled = physics()
+    evaluate(SYSTEM, adapters.nominal(SYSTEM), params, tasks, [0, 1], 4, chunk=4, progress=False)
+    assert physics() == compiled == 2  # the initial segment and the trial segment
 
 
 def test_reported_reward_uses_the_fixed_normaliser_not_the_model():

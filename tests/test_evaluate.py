@@ -1,5 +1,6 @@
 """The evaluation loop's crash semantics and the robot table, on a toy system with known answers."""
 import dataclasses
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -70,3 +71,35 @@ def test_an_evaluation_in_several_calls_equals_one_call():
                   for c in (10, 3))
     for a, b in zip(one, split):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+
+
+class NominalAfterSearch(NamedTuple):
+    """Runs OCCAM's whole search and belief update but always proposes the nominal gains."""
+
+    inner: Any
+    gains_unit: jax.Array
+
+    def init(self, context, key):
+        return self.inner.init(context, key)
+
+    def propose(self, state, context, key):
+        _, state, info = self.inner.propose(state, context, key)
+        return self.gains_unit, state, info
+
+    def observe(self, state, gains_unit, metrics_raw, valid, key):
+        return self.inner.observe(state, gains_unit, metrics_raw, valid, key)
+
+
+def test_equal_gains_give_equal_bits_whichever_adapter_chose_them():
+    """The physics is one program shared by every adapter: an adapter that computes a whole search
+    and then runs the nominal gains measures exactly what the Nominal row measures."""
+    system = dataclasses.replace(SYSTEM, crash_at=1000)
+    cfg = ModelConfig.for_system(system, hidden=(8,), n_bases=3, encoder_hidden=(4,), latent_dim=2)
+    nominal = NominalAdapter(jnp.asarray([0.3]))
+    searching = NominalAfterSearch(occam(init_model(cfg, SCALERS, jax.random.PRNGKey(0)),
+                                         SearchConfig(n_samples=16, n_previous=4)), nominal.gains_unit)
+    params = np.linspace(0.1, 0.9, 6, dtype=np.float32)[:, None]
+    a, b = (evaluate(system, ad, params, jnp.zeros((6, 0)), [0, 1], 5, progress=False) for ad in (nominal, searching))
+    for field in ("gains", "metrics", "reward", "alive"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    assert not np.array_equal(a.predicted, b.predicted)  # the second adapter did predict

@@ -1,5 +1,6 @@
-"""Compile counts of the evaluation: one program per adapter kind, whatever the seeds, the settings
-or an uneven last chunk.  Used by ``make bench``.
+"""Compile counts of the evaluation: one set of programs per adapter kind and batch size (the system's
+two physics programs, shared by every adapter, and the adapter's init, propose and observe), whatever
+the seeds, the settings or an uneven last chunk.  Used by ``make bench``.
 
     python -m experiments.bench_compile
 """

@@ -277,19 +277,18 @@ PAPER_EVAL_SEEDS = {"quadruped": (0,)}
 
 
 # minutes per stage of `python -m experiments.run paper --system <name>` from scratch on the project's
-# 2-core CPU with one JAX CPU device per core, as `make paper` runs it (docs/results.md); `paper`
-# prints them as its estimate.  The race car's and the quadruped's were measured on two devices (the
-# quadruped's evaluations with three seeds, a third of that here); Branin's, Hartmann's and the
-# quadrotor's on one device, while other jobs shared the CPU.
+# 2-core CPU with one JAX CPU device per core, as `make paper` runs it: one `make paper` in two parts
+# (the benchmarks at 2632d4c, the robots at 6c9c5f2; docs/results.md), with CI runs sharing the CPU
+# during the benchmarks' and the race car's stages.  `paper` prints them as its estimate.
 PAPER_MINUTES: dict[str, dict[str, float]] = {
-    "branin": {"dataset": 0.1, "train": 0.5, "train-nll": 0.5, "train-baselines": 0.6, "eval": 9.1},
-    "hartmann": {"dataset": 0.1, "train": 0.4, "train-nll": 0.4, "train-baselines": 0.8, "eval": 3.9},
-    "racecar": {"dataset": 1.8, "train": 3.1, "train-nll": 3.1, "train-baselines": 4.6, "eval": 8.1,
-                "eval-ood": 8.9},
-    "quadrotor": {"dataset": 9.5, "train": 4.7, "train-nll": 5.4, "train-baselines": 7.8, "eval": 12.6,
-                  "eval-ood": 21.4},
-    "quadruped": {"dataset": 5.3, "train": 0.7, "train-nll": 0.7, "train-baselines": 1.8, "eval": 22.7,
-                  "eval-ood": 16.4},
+    "branin": {"dataset": 0.1, "train": 0.8, "train-nll": 1.2, "train-baselines": 1.1, "eval": 10.3},
+    "hartmann": {"dataset": 0.1, "train": 0.8, "train-nll": 0.7, "train-baselines": 1.0, "eval": 4.5},
+    "racecar": {"dataset": 1.7, "train": 3.0, "train-nll": 6.9,
+                "train-baselines": 6.5, "eval": 4.6, "eval-ood": 4.0},
+    "quadrotor": {"dataset": 4.4, "train": 3.5, "train-nll": 5.5,
+                  "train-baselines": 8.1, "eval": 6.1, "eval-ood": 11.2},
+    "quadruped": {"dataset": 6.6, "train": 1.0, "train-nll": 0.9,
+                  "train-baselines": 2.3, "eval": 23.7, "eval-ood": 21.8},
 }
 
 

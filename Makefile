@@ -47,7 +47,7 @@ baselines: $(STAMP)
 PAPER_SYSTEMS ?= branin hartmann racecar quadrotor quadruped
 paper: $(STAMP)
 	for s in $(PAPER_SYSTEMS); do $(DEVICES_ENV) $(PY) -m experiments.run paper --system $$s $(RUN_OPTS) || exit 1; done
-	$(PY) -m experiments.results_doc
+	$(PY) -m experiments.results_doc $(REPORT_OPTS)
 
 # SWEEP="--param friction_limit=200:500:32" sweeps parameters with the trained model (python -m experiments.sweep -h)
 sweep: $(STAMP)
@@ -69,9 +69,10 @@ test-dist: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m experiments.bench
 
-# docs/results.md from the tables under results/
+# docs/results.md from the tables under results/; REPORT_OPTS=--keep carries over the sections of
+# folders that results/ lacks (after rerunning one system)
 report: $(STAMP)
-	$(PY) -m experiments.results_doc
+	$(PY) -m experiments.results_doc $(REPORT_OPTS)
 
 clean:
 	rm -rf results

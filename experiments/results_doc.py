@@ -5,8 +5,12 @@ Each system's section names the command, the commit and the config that made its
 Each ``results/bench*.json`` (``make bench``; e.g. ``bench.json`` from a CPU, another name from a
 GPU machine) adds a section with its targets, the device and the commit; ``results/notes.md``, when
 present, is placed after the introduction (commentary on the tables, such as the reasons for misses).
+With ``--keep``, the sections of folders (and benchmark files) that ``results/`` no longer holds are
+carried over verbatim from the existing document, each still naming the command and commit that made it,
+and so is its commentary when ``results/notes.md`` is absent: rerunning one system updates its sections
+without discarding the others'.
 
-    python -m experiments.results_doc [--results results] [--out docs/results.md]
+    python -m experiments.results_doc [--results results] [--out docs/results.md] [--keep]
 """
 from __future__ import annotations
 
@@ -42,24 +46,43 @@ PAPER_TABLE11 = {
     "OCCAM": {"racecar": ("0.44 ± 0.19", 4), "quadrotor": ("1.82 ± 0.40", 37.5), "quadruped": ("0.74 ± 0.09", 8.7)},
 }
 ROBOTS = ("racecar", "quadrotor", "quadruped")
+TABLE11_TITLE = "Table 11 (in-distribution robots) beside the paper"
 
 
-def table11_section(root: Path) -> str:
-    """supp. Table 11 beside ours: for each robot with a ``<robot>_paper/table.csv``, each of the paper's
-    rows (ours: final reward mean ± std over runs, its spread between training seeds, crash %), then
-    the other rows of our table (the paper search without the safe mode, the NLL loss, no-meta)."""
+def markdown_rows(text: str) -> list[dict]:
+    """The rows of the first markdown table in ``text`` as dicts keyed by its header cells."""
+    lines = [line.strip() for line in text.splitlines()]
+    start = next((i for i, line in enumerate(lines) if line.startswith("|")), None)
+    if start is None:
+        return []
+    cells = lambda line: [c.strip() for c in line.strip("|").split("|")]
+    head, rows = cells(lines[start]), []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        rows.append(dict(zip(head, cells(line))))
+    return rows
+
+
+def table11_section(root: Path, kept: dict | None = None) -> str:
+    """supp. Table 11 beside ours: for each robot with a ``<robot>_paper/table.csv`` (or, failing that, a
+    kept ``<robot>_paper`` section of ``kept``: name -> text), each of the paper's rows (ours: final
+    reward mean ± std over runs, its spread between training seeds, crash %), then the other rows of our
+    table (the paper search without the safe mode, the NLL loss, no-meta)."""
     tables = {}
     for robot in ROBOTS:
         path = root / f"{robot}_paper" / "table.csv"
         if path.exists():
             with open(path, newline="") as f:
                 tables[robot] = {r["method"]: r for r in csv.DictReader(f)}
+        elif kept and f"{robot}_paper" in kept:
+            tables[robot] = {r["method"]: r for r in markdown_rows(kept[f"{robot}_paper"])}
     if not tables:
         return ""
     reward, crash = "final reward (last 5, crash = 0)", "crash %"
     head = "| method | " + " | ".join(f"{r}: ours (between training seeds) | {r}: crash % | {r}: paper, crash %"
                                       for r in tables) + " |"
-    lines = ["## Table 11 (in-distribution robots) beside the paper", "",
+    lines = [f"## {TABLE11_TITLE}", "",
              "Assembled by `make report` from the `<robot>_paper/table.csv` files below (each section names its "
              "command and commit). Our rewards use each system's fixed normaliser and the paper's its own "
              "scalers, so rewards compare only within a column; crash rates compare directly.", "",
@@ -125,19 +148,43 @@ def bench_section(path: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def split_sections(doc: str) -> tuple[str, dict[str, str]]:
+    """(the commentary between the reading guide and the first section, {section name: its text}) of a
+    document this module wrote; Table 11's assembled section is left out (it is rebuilt)."""
+    parts = doc.split("\n## ")
+    intro, sections = parts[0], {}
+    for part in parts[1:]:
+        name, _, body = part.partition("\n")
+        sections[name.strip()] = "## " + part.rstrip() + "\n"
+    sections.pop(TABLE11_TITLE, None)
+    commentary = intro.split(READING, 1)[1].strip() if READING in intro else ""
+    return commentary, sections
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.results_doc", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--results", default="results")
     ap.add_argument("--out", default="docs/results.md")
     ap.add_argument("--note", default="", help="a line on the run conditions (e.g. other jobs sharing the machine)")
+    ap.add_argument("--keep", action="store_true",
+                    help="carry over from the existing --out document the sections of folders that --results lacks")
     args = ap.parse_args(argv)
-    root = Path(args.results)
+    root, out = Path(args.results), Path(args.out)
     # each system's folder, then the folders of its other test sets (<folder>/<test set>/, e.g. a paper
     # folder's out-of-distribution evaluation)
     systems = [p for p in root.glob("*") if (p / "table.md").exists()]
     folders = sorted(systems + [q for p in systems for q in p.glob("*") if (q / "table.md").exists()])
-    if not folders:
+    commentary, kept = "", {}
+    if args.keep:
+        if not out.exists():
+            print(f"error: --keep: no document at {out} to carry sections over from")
+            return 2
+        commentary, kept = split_sections(out.read_text())
+    sections = {f.relative_to(root).as_posix(): section(f, f.relative_to(root).as_posix()) for f in folders}
+    sections.update({f"Benchmarks: {p.name}": bench_section(p) for p in sorted(root.glob("bench*.json"))})
+    kept = {name: text for name, text in kept.items() if name not in sections}
+    if not sections and not kept:
         print(f"error: no results/<system>/table.md under {root}; run `make eval SYSTEM=...` first")
         return 2
     head = ["# Results", "", "Written by `make report` from the tables under `results/`. Every section names the "
@@ -146,12 +193,16 @@ def main(argv=None) -> int:
         head += [args.note, ""]
     if (root / "notes.md").exists():  # commentary kept with the results (misses and their reasons)
         head += [(root / "notes.md").read_text().strip(), ""]
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    benches = [bench_section(p) for p in sorted(root.glob("bench*.json"))]
-    table11 = [t for t in (table11_section(root),) if t]
-    sections = [section(f, f.relative_to(root).as_posix()) for f in folders]
-    Path(args.out).write_text("\n".join(head + table11 + sections + benches) + "\n")
-    print(f"[report] {len(folders)} system(s) -> {args.out}")
+    elif commentary:
+        head += [commentary, ""]
+    every = {**kept, **sections}
+    folder_names = sorted(n for n in every if not n.startswith("Benchmarks: "))
+    bench_names = sorted(n for n in every if n.startswith("Benchmarks: "))
+    table11 = [t for t in (table11_section(root, kept),) if t]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(head + table11 + [every[n] for n in folder_names + bench_names]) + "\n")
+    carried = f", {len(kept)} section(s) carried over" if kept else ""
+    print(f"[report] {len(folders)} folder(s){carried} -> {out}")
     return 0
 
 

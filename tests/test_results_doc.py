@@ -54,3 +54,39 @@ def test_report_gives_a_folders_other_test_set_its_own_section(tmp_path):
     first, second = text.index("## racecar_paper\n"), text.index("## racecar_paper/ood\n")
     assert first < text.index("in_distribution test set") < second < text.index("ood test set")
     assert "smoke" not in text  # a folder of systems (make smoke's) is not a system's test set
+
+
+def test_keep_replaces_the_rerun_folders_sections_and_carries_the_others_over(tmp_path):
+    """A rerun of one robot updates its section and its Table 11 columns; another robot's section, its
+    Table 11 columns (read back from its markdown table), the benchmark section and the commentary stay."""
+    head = "| method | final reward (last 5, crash = 0) | between training seeds | crash % |\n|---|---|---|---|\n"
+    old = tmp_path / "old"
+    for robot, row in (("racecar", "| OCCAM | 1.0 ± 0.5 | 1.0 ± 0.1 | 23.5 |\n"),
+                       ("quadrotor", "| OCCAM | 16.6 ± 2.5 | 16.6 ± 0.6 | 0.9 |\n")):
+        (old / f"{robot}_paper").mkdir(parents=True)
+        (old / f"{robot}_paper" / "table.md").write_text(f"### {robot}: in_distribution test set\n\n" + head + row)
+    (old / "notes.md").write_text("### Why the misses\n\nThe reasons.")
+    (old / "bench.json").write_text(json.dumps(dict(info=dict(machine="m", backend="cpu", device_kind="cpu",
+                                                              device_count=1, jax="0"), results={"a.s": 1.0},
+                                                    targets={"a.s": 2.0})))
+    doc = tmp_path / "results.md"
+    assert results_doc.main(["--results", str(old), "--out", str(doc)]) == 0
+    new = tmp_path / "new"
+    (new / "racecar_paper").mkdir(parents=True)
+    (new / "racecar_paper" / "table.md").write_text("### racecar: in_distribution test set\n\n" + head
+                                                    + "| OCCAM | 1.2 ± 0.4 | 1.2 ± 0.1 | 4.0 |\n")
+    (new / "racecar_paper" / "table.csv").write_text(
+        "method,\"final reward (last 5, crash = 0)\",between training seeds,crash %\nOCCAM,1.2 ± 0.4,1.2 ± 0.1,4.0\n")
+    assert results_doc.main(["--results", str(new), "--out", str(doc), "--keep"]) == 0
+    text = doc.read_text()
+    assert "23.5" not in text and "| OCCAM | 1.2 ± 0.4 | 1.2 ± 0.1 | 4.0 |" in text
+    assert "| OCCAM | 16.6 ± 2.5 | 16.6 ± 0.6 | 0.9 |" in text and "The reasons." in text and "`a.s`" in text
+    table11 = text.split("## Table 11")[1].split("\n## ")[0]
+    occam = next(line for line in table11.splitlines() if line.startswith("| OCCAM |"))
+    assert [c.strip() for c in occam.split("|")[2:-1]][:5] == [
+        "1.2 ± 0.4 (1.2 ± 0.1)", "4.0", "0.44 ± 0.19, 4 %", "16.6 ± 2.5 (16.6 ± 0.6)", "0.9"]
+    assert text.count("## racecar_paper\n") == 1 and text.index("## quadrotor_paper") < text.index("## racecar_paper")
+    # the same call again changes nothing: carrying over is a fixed point
+    assert results_doc.main(["--results", str(new), "--out", str(doc), "--keep"]) == 0
+    assert doc.read_text() == text
+    assert results_doc.main(["--results", str(new), "--out", str(tmp_path / "none.md"), "--keep"]) == 2

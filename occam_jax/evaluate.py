@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from occam_jax.sharding import map_sharded
+from occam_jax.sharding import map_sharded, replicate
 from occam_jax.system import System
 
 
@@ -68,6 +68,8 @@ def physics_programs(system: System):
     ``start(b)`` (params, task, k_init, k_seg0) -> (state, context, crashed) after the initial segment
     with the nominal gains, and ``segment(b)`` (theta, g_unit, task, state, key) -> (gains raw, Segment,
     reward) of one trial."""
+    if system in _PHYSICS:
+        return _PHYSICS[system]
     nominal = jnp.asarray(system.nominal_gains, jnp.float32)
 
     def start(b):
@@ -80,8 +82,7 @@ def physics_programs(system: System):
         seg = system.run_segment(b["theta"], gains, b["task"], b["state"], b["key"])
         return gains, seg, system.reward(seg.metrics)
 
-    if system not in _PHYSICS:
-        _PHYSICS[system] = jax.jit(jax.vmap(start)), jax.jit(jax.vmap(segment))
+    _PHYSICS[system] = jax.jit(jax.vmap(start)), jax.jit(jax.vmap(segment))
     return _PHYSICS[system]
 
 
@@ -108,6 +109,7 @@ def run_chunk(system: System, adapter, n_trials: int, b, size: int) -> Episode:
     key (n, 2) and optionally schedule (n, T, P).  Returns an Episode of numpy arrays (n, ...)."""
     start, segment = physics_programs(system)
     init, propose, observe = ADAPTER_PROGRAMS
+    adapter = replicate(adapter)  # once per chunk, not at each of its 2 T + 1 adapter calls
     call = functools.partial(map_sharded, size=size)
     keys = jax.vmap(lambda k: episode_keys(k, n_trials))(jnp.asarray(b["key"]))
     k_init, k_seg0, k_adapt, k_seg = (np.asarray(k) for k in keys)

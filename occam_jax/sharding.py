@@ -74,12 +74,15 @@ def shard_leading(tree, size: int | None = None):
 
 def replicate(tree):
     """Place a host pytree (e.g. a model or an adapter) whole on every device of every process.
-    A no-op on one device."""
+    A no-op on one device, and for leaves already placed so (a tree replicated once and passed to
+    many calls)."""
     if jax.device_count() == 1:
         return tree
     sharding = NamedSharding(batch_mesh(), PartitionSpec())
 
     def place(x):
+        if isinstance(x, jax.Array) and x.sharding.is_equivalent_to(sharding, x.ndim):
+            return x
         x = np.asarray(x)
         return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
 

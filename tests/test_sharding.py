@@ -16,6 +16,7 @@ SCRIPT = textwrap.dedent("""
     from occam_jax.model import ModelConfig, init_model
     from occam_jax.train import training_scalers
     from occam_jax.search import SearchConfig
+    from occam_jax.sharding import replicate
     s = get_system("hartmann")
     data = dataset.load(dataset.generate(s, {out!r} + "/ds", 10, 8, seed=1, chunk_tasks=10, progress=False), s)
     sc = training_scalers(s, data, 0.2)
@@ -23,8 +24,11 @@ SCRIPT = textwrap.dedent("""
     ad = occam(m, SearchConfig(n_samples=64, n_previous=4, beta0=0.5))
     params = s.params.sample_ood(jax.random.PRNGKey(2), (3,))
     ep = evaluate(s, ad, params, jnp.zeros((3, 0)), [0, 1, 2], 4, progress=False)
+    placed = replicate(ad)  # a replicated tree passes through replicate again unmoved
+    kept = all(a is b for a, b in zip(jax.tree.leaves(placed), jax.tree.leaves(replicate(placed))))
     np.savez({out!r} + "/out.npz", metrics=data["metrics"], gains=data["gains"], eval_gains=ep.gains,
-             eval_reward=ep.reward, n=len(jax.devices()))
+             eval_reward=ep.reward, n=len(jax.devices()), kept=kept,
+             on_all=all(len(x.sharding.device_set) == len(jax.devices()) for x in jax.tree.leaves(placed)))
 """)
 
 
@@ -45,5 +49,6 @@ def test_one_and_four_devices_agree(tmp_path):
     runs = [_start(tmp_path, 1), _start(tmp_path, 4)]  # both at once: each compiles on its own core
     one, four = (_result(*r) for r in runs)
     assert int(one["n"]) == 1 and int(four["n"]) == 4
+    assert bool(four["kept"]) and bool(four["on_all"])
     for k in ("metrics", "gains", "eval_gains", "eval_reward"):
         np.testing.assert_allclose(one[k], four[k], rtol=1e-5, atol=1e-6, err_msg=k)

@@ -100,6 +100,14 @@ SAFE_GRID = (
     ("warm + improve 1 + drop 0, kappa 2", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=2.0), True),
     ("improve 1 + trust 0.05 + chance 0.9, kappa 1",
      dict(improve_kappa=1.0, trust_radius=0.05, min_survival=0.9, survival_kappa=1.0), None),
+    # the warm start with a small safe set around the gains driven (the race car under the original rules)
+    ("warm + improve 1 + trust 0.05", dict(improve_kappa=1.0, trust_radius=0.05), True),
+    ("warm + improve 2 + trust 0.1", dict(improve_kappa=2.0, trust_radius=0.1), True),
+    ("warm + improve 2 + trust 0.05", dict(improve_kappa=2.0, trust_radius=0.05), True),
+    ("warm + improve 3", dict(improve_kappa=3.0), True),
+    ("warm + improve 3 + trust 0.1", dict(improve_kappa=3.0, trust_radius=0.1), True),
+    ("warm + improve 1 + trust 0.1 + chance 0.9, kappa 1",
+     dict(improve_kappa=1.0, trust_radius=0.1, min_survival=0.9, survival_kappa=1.0), True),
 ) + tuple(  # the safe set centred on the best measured gains ("best"), with and without the improvement test
     ((f"improve {imp:g} + " if imp else "") + f"trust {radius:g} + best + chance {p:g}, kappa 1",
      dict(trust_radius=radius, best_margin=0.0, min_survival=p, survival_kappa=1.0,

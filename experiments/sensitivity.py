@@ -108,6 +108,11 @@ SAFE_GRID = (
     ("warm + improve 3 + trust 0.1", dict(improve_kappa=3.0, trust_radius=0.1), True),
     ("warm + improve 1 + trust 0.1 + chance 0.9, kappa 1",
      dict(improve_kappa=1.0, trust_radius=0.1, min_survival=0.9, survival_kappa=1.0), True),
+    ("warm + trust 0.05", dict(trust_radius=0.05), True),
+    ("warm + improve 1 + trust 0.03", dict(improve_kappa=1.0, trust_radius=0.03), True),
+    ("warm + improve 0.5 + trust 0.05", dict(improve_kappa=0.5, trust_radius=0.05), True),
+    ("warm + improve 1 + trust 0.05 + chance 0.9, kappa 1",
+     dict(improve_kappa=1.0, trust_radius=0.05, min_survival=0.9, survival_kappa=1.0), True),
 ) + tuple(  # the safe set centred on the best measured gains ("best"), with and without the improvement test
     ((f"improve {imp:g} + " if imp else "") + f"trust {radius:g} + best + chance {p:g}, kappa 1",
      dict(trust_radius=radius, best_margin=0.0, min_survival=p, survival_kappa=1.0,

@@ -105,7 +105,9 @@ class QuadrupedSystem(System):
     mpc_iters: int = 40  # QP iterations per plan (warm-started)
     segment_steps: int = 150  # control steps per adaptation interval (3 s)
     initial_segment_steps: int = 150  # the initial (warm-up) segment
-    solver_iterations: int = 1
+    # Newton iterations of MuJoCo's contact solve: one leaves it unconverged at low friction (pyramidal
+    # cone), where the feet then slide and the robot falls (NOTES.md); 4 matches 8
+    solver_iterations: int = 4
     ls_iterations: int = 5
     crash_height: float = 0.12  # m, trunk height below which the robot has fallen
     crash_tilt: float = 1.0  # rad, trunk tilt (angle of its z axis from vertical) beyond which it fell

@@ -1,7 +1,7 @@
 """Quadruped simulator tests (default model-predictive stance controller): walking in every gait,
 payload, friction, standing, batching, crash handling.
 
-One jitted, vmapped rollout of 1 s chunks (13 robots) is compiled once (module fixture) and
+One jitted, vmapped rollout of 1 s chunks (15 robots) is compiled once (module fixture) and
 chained: 3 s for most tests, continued to 10 s for the long nominal walk; the walking criteria of
 every gait on every slow test command, the single-call comparison and the WLS option are
 ``slow`` tests (``make test-slow``).
@@ -23,10 +23,13 @@ ZERO = np.zeros(3, np.float32)
 TRACK = np.array([[1.0, 0.0, 0.0], [0.2, 0.2, 0.0], [0.0, 0.5, 0.0], [0.75, 0.0, 0.3]], np.float32)
 # ... then the other four gaits (pronk, bound, pace, gallop; other knobs nominal) at (0.5, 0, 0)
 OTHER_GAITS = (0, 2, 3, 4)
+# ... then nominal trot at the training box's low friction (0.3) on two commands
+LOW_MU_CMDS = np.array([FWD, [0.0, 0.5, 0.0]], np.float32)
+LOW_MU_ROWS = 5 + len(TRACK) + len(OTHER_GAITS) + np.arange(len(LOW_MU_CMDS))
 THETAS = np.array([NOM, [3.0, 1.0, 1.0, 0.2], [0.0, 1.0, 0.05, 0.2], NOM, [0.0, 0.05, 1.0, 0.2]]
-                  + [NOM] * (len(TRACK) + len(OTHER_GAITS)), np.float32)
+                  + [NOM] * (len(TRACK) + len(OTHER_GAITS)) + [[0.0, 1.0, 0.3, 0.2]] * len(LOW_MU_CMDS), np.float32)
 CMDS = np.concatenate([np.array([FWD, FWD, FWD, ZERO, FWD], np.float32), TRACK,
-                       np.tile(FWD, (len(OTHER_GAITS), 1))])
+                       np.tile(FWD, (len(OTHER_GAITS), 1)), LOW_MU_CMDS])
 GAIT_ROW = {1: 0} | {g: 5 + len(TRACK) + i for i, g in enumerate(OTHER_GAITS)}
 CHUNK = 50  # control steps per call of the compiled rollout (1 s)
 
@@ -115,6 +118,17 @@ def test_payload_lowers_body_and_raises_torque(batch):
 def test_low_friction_slips(batch):
     _, log, _ = batch
     assert log.metric[2, :, 0].mean() > 2.0 * log.metric[0, :, 0].mean()
+
+
+@pytest.mark.parametrize("i", range(len(LOW_MU_CMDS)))
+def test_low_training_friction_trot_walks(batch, i):
+    # friction 0.3 (the training box's low end): the stance feet carry the planned forces without
+    # sliding away (with one Newton iteration of the contact solver both fell within 2.5 s)
+    _, log, _ = batch
+    k = LOW_MU_ROWS[i]
+    assert not log.crashed[k].any()
+    v = log.row[k, 50:]
+    np.testing.assert_allclose([v[:, 0].mean(), v[:, 1].mean()], LOW_MU_CMDS[i, :2], atol=0.25)
 
 
 def test_zero_command_stays_put(batch):
@@ -210,7 +224,7 @@ def test_vmap_equals_single_call(sysm, batch):
 # test command with speed <= 1 m/s (trot also (2, 0, 0) and (1, 0, 2)): no fall, mean forward speed
 # after the first second within 0.15 m/s of the command.  Cases that do not meet it yet (NOTES.md's
 # walking table) are expected failures.
-KNOWN_MISSES = {("pronk", (1.0, 0.0, 0.0)), ("pronk", (0.0, 0.5, 0.0)), ("trot", (2.0, 0.0, 0.0))}
+KNOWN_MISSES = {("pronk", (0.0, 0.5, 0.0)), ("trot", (2.0, 0.0, 0.0))}
 CASES = [(GAIT_NAMES[g], tuple(float(x) for x in c)) for g, c in gait_cases()]
 
 

@@ -264,6 +264,16 @@ PAPER_ROW_BETA = {"branin": (("OCCAM (NLL loss)", 2.0, -0.5), ("F-PACOH", 2.0, -
 # rules (steering-magnitude braking; a segment crashes only when it times out far from its target)
 PAPER_SYSTEM_OPTIONS = {"racecar": (("braking", "steer"), ("crash_rule", "final"))}
 
+# the safe mode of a robot's paper protocol where its system options change what a crash is: overrides of
+# the paper search (SearchConfig.paper()) and the warm start.  The race car under the original rules,
+# chosen on 64 validation cars near the training box's faces over three training seeds (`python -m
+# experiments.sensitivity --system racecar --protocol paper --train-seeds 3 --safe --val-edge 0.2`,
+# docs/safety.md): the nominal gains at trial 0, then only gains within 0.03 (normalised) of gains driven
+# without a crash and predicted better than the best of them at two posterior std, else those gains
+# again.  Validation: 1.636 at 0.3 % crashes (Nominal 1.168 at 0 %), against 1.384 at 9.4 % for the
+# project rules' safe mode (improve 2, no warm start) and 1.410 at 11.3 % for the paper search.
+PAPER_SAFE_MODE = {"racecar": (dict(improve_kappa=2.0, trust_radius=0.03), True)}
+
 
 # The quadruped's paper protocol runs one evaluation seed per trained model (3 runs per robot and
 # command and row, one per training seed; 360 per row): its evaluation is the costliest stage of
@@ -300,7 +310,8 @@ def with_system_options(cfg: ExperimentConfig, options) -> ExperimentConfig:
 def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
     """``cfg`` under the paper's protocol (dataset and training: ``PAPER_DATA``, ``PAPER_TRAIN``; beta
     schedule: ``PAPER_BETA`` over the new trial count; OCCAM's phase-2 loss: ``PAPER_OCCAM_LOSS``; system
-    options: ``PAPER_SYSTEM_OPTIONS``; evaluation seeds: ``PAPER_EVAL_SEEDS``)."""
+    options: ``PAPER_SYSTEM_OPTIONS``; safe mode: ``PAPER_SAFE_MODE``; evaluation seeds:
+    ``PAPER_EVAL_SEEDS``)."""
     cfg = with_system_options(cfg, PAPER_SYSTEM_OPTIONS.get(cfg.system, ()))
     if cfg.system in PAPER_TRIALS:
         n, s = PAPER_TRIALS[cfg.system], cfg.search
@@ -313,6 +324,9 @@ def paper_protocol(cfg: ExperimentConfig) -> ExperimentConfig:
                           points_per_task=points, train=train,
                           row_beta=PAPER_ROW_BETA.get(cfg.system, ()),
                           occam_loss=PAPER_OCCAM_LOSS.get(cfg.system, cfg.occam_loss))
+    if cfg.system in PAPER_SAFE_MODE:
+        over, warm = PAPER_SAFE_MODE[cfg.system]
+        cfg = cfg.scaled(search=dataclasses.replace(cfg.search.paper(), **over), warm_start=warm)
     return cfg.scaled(test_set="in_distribution", train_seeds=tuple(range(3)),
                       seeds=PAPER_EVAL_SEEDS.get(cfg.system, cfg.seeds))
 

@@ -160,6 +160,15 @@ def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
     car, default_car = run.system_of(robot), run.system_of(get_config("racecar"))
     assert (car.braking, car.crash_rule) == ("steer", "final")
     assert (default_car.braking, default_car.crash_rule) == ("curvature", "any_step")
+    # under those rules the car's safe mode is its own (chosen on validation): the paper search with a small
+    # safe set, the improvement test and the warm start; the paper-search row is the same search without it
+    from experiments.configs import PAPER_SAFE_MODE
+
+    over, warm = PAPER_SAFE_MODE["racecar"]
+    assert robot.warm_start == warm and robot.search.safe_mode and robot.search != get_config("racecar").search
+    assert all(getattr(robot.search, k) == v for k, v in over.items())
+    assert robot.search.paper() == get_config("racecar").search.paper()
+    assert get_config("quadrotor", protocol="paper").search == get_config("quadrotor").search
     with pytest.raises(ValueError, match="protocol"):
         get_config("branin", protocol="nope")
 

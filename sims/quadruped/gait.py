@@ -146,7 +146,7 @@ class Tuning(NamedTuple):
     kp_wz: float = 1.0  # Nm s/rad yaw-rate P
     ki_v: float = 4.0  # 1/s^2 horizontal velocity I
     ki_wz: float = 2.0  # Nm/rad yaw-rate I
-    int_max: float = 0.5  # clip of each integral (m/s s or rad); also the MPC's tracking-error offset
+    int_max: float = 0.5  # clip of each integral (m/s s or rad)
     w_fxy: float = 1.0  # wrench-allocation weights: horizontal force (vertical force 10, yaw moment 1)
     w_m: float = 10.0  # roll/pitch moment
     # model-predictive stance controller (stance_ctrl="mpc"): weights of its condensed cost (mpc.MPCWeights)
@@ -164,6 +164,7 @@ class Tuning(NamedTuple):
     swing_level: float = 0.5  # fraction of the trunk tilt the MPC controller's swing heights correct
     mpc_accel: float = 3.0  # m/s^2, rate limit of the linear velocity command (MPC)
     mpc_yaw_accel: float = 6.0  # rad/s^2, rate limit of the yaw-rate command (MPC)
+    mpc_int_max: float = 1.0  # int_max of the MPC controller (its tracking-error offset, m or rad)
 
     def mpc_weights(self) -> mpc.MPCWeights:
         return mpc.MPCWeights(self.m_rp, self.m_yaw, self.m_xy, self.m_z, self.m_wxy, self.m_wz, self.m_vxy,
@@ -320,7 +321,8 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
 
     # ---- stance legs: ground-reaction forces -> joint torques ----
     e3 = jnp.concatenate([v_cmd - v_head, (wz_cmd - wz)[None]])
-    v_int = jnp.clip(cstate.v_int + ctrl_dt * e3, -tn.int_max, tn.int_max)
+    int_max = tn.mpc_int_max if use_mpc else tn.int_max
+    v_int = jnp.clip(cstate.v_int + ctrl_dt * e3, -int_max, int_max)
     st = stance.astype(jnp.float32)
     if use_mpc:
         # a foot that touched down after the plan was made gets the plan's second-step force

@@ -40,7 +40,7 @@ HORIZON = 10  # MPC steps per gait cycle
 class MPCWeights(NamedTuple):
     """State weights of the condensed cost (per unit^2) and the force regularisation."""
 
-    w_rp: float = 1.0  # roll, pitch (rad)
+    w_rp: float = 3.0  # roll, pitch (rad)
     w_yaw: float = 20.0  # yaw (rad) relative to the integrated command
     w_xy: float = 3.0  # horizontal position (m) relative to the integrated command
     w_z: float = 50.0  # height (m)

@@ -43,7 +43,7 @@ class MPCWeights(NamedTuple):
     w_rp: float = 3.0  # roll, pitch (rad)
     w_yaw: float = 20.0  # yaw (rad) relative to the integrated command
     w_xy: float = 3.0  # horizontal position (m) relative to the integrated command
-    w_z: float = 50.0  # height (m)
+    w_z: float = 100.0  # height (m)
     w_wxy: float = 0.03  # roll/pitch rate (rad/s)
     w_wz: float = 1.0  # yaw rate
     w_vxy: float = 0.2  # horizontal velocity (m/s)

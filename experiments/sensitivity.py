@@ -100,24 +100,15 @@ SAFE_GRID = (
     ("warm + improve 1 + drop 0, kappa 2", dict(improve_kappa=1.0, survival_drop=0.0, survival_kappa=2.0), True),
     ("improve 1 + trust 0.05 + chance 0.9, kappa 1",
      dict(improve_kappa=1.0, trust_radius=0.05, min_survival=0.9, survival_kappa=1.0), None),
-    # the warm start with a small safe set around the gains driven (the race car under the original rules)
-    ("warm + improve 1 + trust 0.05", dict(improve_kappa=1.0, trust_radius=0.05), True),
-    ("warm + improve 2 + trust 0.1", dict(improve_kappa=2.0, trust_radius=0.1), True),
-    ("warm + improve 2 + trust 0.05", dict(improve_kappa=2.0, trust_radius=0.05), True),
-    ("warm + improve 3", dict(improve_kappa=3.0), True),
-    ("warm + improve 3 + trust 0.1", dict(improve_kappa=3.0, trust_radius=0.1), True),
     ("warm + improve 1 + trust 0.1 + chance 0.9, kappa 1",
      dict(improve_kappa=1.0, trust_radius=0.1, min_survival=0.9, survival_kappa=1.0), True),
-    ("warm + trust 0.05", dict(trust_radius=0.05), True),
-    ("warm + improve 1 + trust 0.03", dict(improve_kappa=1.0, trust_radius=0.03), True),
-    ("warm + improve 1 + trust 0.02", dict(improve_kappa=1.0, trust_radius=0.02), True),
-    ("warm + improve 1 + trust 0.01", dict(improve_kappa=1.0, trust_radius=0.01), True),
-    ("warm + improve 2 + trust 0.03", dict(improve_kappa=2.0, trust_radius=0.03), True),
-    ("warm + improve 0.5 + trust 0.03", dict(improve_kappa=0.5, trust_radius=0.03), True),
-    ("warm + trust 0.03", dict(trust_radius=0.03), True),
-    ("warm + improve 0.5 + trust 0.05", dict(improve_kappa=0.5, trust_radius=0.05), True),
     ("warm + improve 1 + trust 0.05 + chance 0.9, kappa 1",
      dict(improve_kappa=1.0, trust_radius=0.05, min_survival=0.9, survival_kappa=1.0), True),
+) + tuple(  # the warm start with a small safe set around the gains driven (the race car under the original rules)
+    ("warm + " + " + ".join(([f"improve {imp:g}"] if imp is not None else []) + ([f"trust {r:g}"] if r else [])),
+     dict(**({"improve_kappa": imp} if imp is not None else {}), **({"trust_radius": r} if r else {})), True)
+    for imp, r in ((1.0, 0.05), (2.0, 0.1), (2.0, 0.05), (3.0, None), (3.0, 0.1), (None, 0.05), (0.5, 0.05),
+                   (1.0, 0.03), (1.0, 0.02), (1.0, 0.01), (2.0, 0.03), (0.5, 0.03), (None, 0.03))
 ) + tuple(  # the safe set centred on the best measured gains ("best"), with and without the improvement test
     ((f"improve {imp:g} + " if imp else "") + f"trust {radius:g} + best + chance {p:g}, kappa 1",
      dict(trust_radius=radius, best_margin=0.0, min_survival=p, survival_kappa=1.0,

@@ -154,8 +154,7 @@ def split_sections(doc: str) -> tuple[str, dict[str, str]]:
     parts = doc.split("\n## ")
     intro, sections = parts[0], {}
     for part in parts[1:]:
-        name, _, body = part.partition("\n")
-        sections[name.strip()] = "## " + part.rstrip() + "\n"
+        sections[part.partition("\n")[0].strip()] = "## " + part.rstrip() + "\n"
     sections.pop(TABLE11_TITLE, None)
     commentary = intro.split(READING, 1)[1].strip() if READING in intro else ""
     return commentary, sections

@@ -41,10 +41,12 @@ GAIN_NAMES = ("body_height", "step_freq", "gait_phase", "gait_offset", "gait_bou
 GAIN_LOW = (-0.15, 2.0, 0.0, 0.0, 0.0, 0.07, 0.15)
 GAIN_HIGH = (0.15, 4.0, 0.5, 0.5, 0.5, 0.35, 0.45)
 NOMINAL_GAINS = (0.0, 3.0, 0.5, 0.0, 0.0, 0.08, 0.275)
-# where random behaviours for dataset generation are drawn (a sub-box of the gain box): swing
-# heights above ~0.2 m and crouching below -0.10 m make the hand-built controller fall (NOTES.md)
-SAMPLE_LOW = (-0.10, 2.0, 0.0, 0.0, 0.0, 0.07, 0.15)
-SAMPLE_HIGH = (0.15, 4.0, 0.5, 0.5, 0.5, 0.20, 0.45)
+# where random behaviours for dataset generation are drawn (a sub-box of the gain box, the gaits
+# unchanged): crouching below the nominal height, steps slower than 2.5 Hz, swing heights above
+# 0.17 m and stances narrower than 0.25 m each make the stance controller fall in 2-3x as many
+# 3 s segments as the rest of their range (NOTES.md, "Sampling box")
+SAMPLE_LOW = (0.0, 2.5, 0.0, 0.0, 0.0, 0.07, 0.25)
+SAMPLE_HIGH = (0.15, 4.0, 0.5, 0.5, 0.5, 0.17, 0.45)
 GAITS = np.array(
     [[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, 0.5], [0.25, 0.0, 0.0]], np.float32
 )  # pronk, trot, bound, pace, gallop

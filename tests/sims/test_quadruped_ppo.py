@@ -98,9 +98,9 @@ def test_behaviour_draws_cover_the_gain_box(env):
     cont = [0, 1, 5, 6]
     u = (b[:, cont] - lo[cont]) / (hi - lo)[cont]  # uniform in [0, 1] on each continuous knob
     np.testing.assert_allclose([u.min(0), u.max(0), u.mean(0)], [np.zeros(4), np.ones(4), np.full(4, 0.5)], atol=0.02)
-    # outside the narrowed sub-box: swing height > 0.20 m on (0.35 - 0.20) / 0.28 of draws, crouch < -0.10 on 1/6
-    assert np.mean(b[:, 5] > gait.SAMPLE_HIGH[5]) == pytest.approx(0.15 / 0.28, abs=0.03)
-    assert np.mean(b[:, 0] < gait.SAMPLE_LOW[0]) == pytest.approx(1 / 6, abs=0.03)
+    # outside the narrowed sub-box as often as its share of each knob's range
+    assert np.mean(b[:, 5] > gait.SAMPLE_HIGH[5]) == pytest.approx((hi[5] - gait.SAMPLE_HIGH[5]) / (hi - lo)[5], abs=0.03)
+    assert np.mean(b[:, 0] < gait.SAMPLE_LOW[0]) == pytest.approx((gait.SAMPLE_LOW[0] - lo[0]) / (hi - lo)[0], abs=0.03)
     which = np.argmin(np.abs(b[:, None, 2:5] - GAITS[None]).sum(-1), axis=1)
     assert np.all(np.abs(b[:, 2:5] - GAITS[which]).sum(-1) == 0)
     np.testing.assert_allclose(np.bincount(which, minlength=5) / len(b), 0.2, atol=0.03)

@@ -154,6 +154,21 @@ def robot_rows(results: dict, last_k: int) -> list[dict]:
     return rows
 
 
+def gain_class_rows(results: dict, names: tuple[str, ...], classify) -> list[dict]:
+    """Share of each method's trials run with each class of gains (e.g. the quadruped's gait):
+    trials of launched runs up to and including a crash.  ``classify``: gains (..., G) -> (...,) int."""
+    rows = []
+    for method, eps in results.items():
+        ep = pool(eps)
+        launched = ep.launched.reshape(-1)
+        ran = ep.alive.reshape(launched.size, -1)[launched]
+        cls = classify(ep.gains).reshape(launched.size, -1)[launched][ran]
+        counts = np.bincount(cls, minlength=len(names))
+        rows.append({"method": method, "trials": int(ran.sum()),
+                     **{n: f"{c / max(ran.sum(), 1):.1%}" for n, c in zip(names, counts)}})
+    return rows
+
+
 def _robot_finals(ep, last_k: int):
     """(final rewards, crashed flags, survivors' final rewards) over the launched runs of one Episode."""
     launched = ep.launched.reshape(-1)

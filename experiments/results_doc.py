@@ -31,7 +31,7 @@ rows run the NLL phase-2 loss, which validation chose over the paper's MSE, and 
 row beside them; in-distribution test sets on the robots; the race car under the original code's
 braking and crash rules)."""
 
-TABLES = ("table", "search", "loss_comparison", "mass_drop", "friction_sweep", "drifting_grip", "sensitivity",
+TABLES = ("table", "gain_classes", "search", "loss_comparison", "mass_drop", "friction_sweep", "drifting_grip", "sensitivity",
           "sensitivity_model_nll", "sensitivity_model_cal", "sensitivity_f_pacoh")
 
 

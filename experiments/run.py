@@ -322,6 +322,10 @@ def write_robot_reports(cfg: ExperimentConfig, root: Path, system, results: dict
     if "OCCAM" in results and "OCCAM + refine" in results:
         report.write_table(report.robot_rows({k: results[k] for k in ("OCCAM", "OCCAM + refine")}, cfg.last_k),
                            root / "search", f"{system.name}: random search vs + gradient refinement (equal budget)")
+    if hasattr(system, "gain_class"):
+        report.write_table(report.gain_class_rows(main, system.gain_class_names, system.gain_class), root / "gain_classes",
+                           f"{system.name}: share of trials run with each {system.gain_class_kind} "
+                           "(launched runs, trials up to a crash)")
     pooled = {k: report.pool(v) for k, v in main.items()}
     report.plot_reward_curve(pooled, root / "reward_curve.png", cfg.x_per_trial, cfg.x_label,
                              f"{system.name}: reward minus Nominal ({cfg.test_set})")

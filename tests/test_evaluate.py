@@ -53,6 +53,17 @@ def test_robot_table_counts_crashes_and_zeroes_crashed_rewards():
     assert row["final reward (runs without crash)"].startswith("3.500")
 
 
+def test_gain_class_table_counts_the_trials_each_run_ran_before_its_crash():
+    # gains (R=3, S=1, T=4, 1) classified by sign; run 2 crashed in trial 1, run 3 never launched
+    gains = np.array([[1, 1, -1, 1], [-1, -1, 1, 1], [1, 1, 1, 1]], np.float32).reshape(3, 1, 4, 1)
+    alive = np.array([[1, 1, 1, 1], [1, 1, 0, 0], [0, 0, 0, 0]], bool).reshape(3, 1, 4)
+    z = np.zeros((3, 1, 4))
+    ep = Episode(gains, z, z, z, z, z.astype(bool), alive, z, z, z.astype(bool), np.array([[1], [1], [0]], bool))
+    row = report.gain_class_rows({"m": ep}, ("neg", "pos"), lambda g: (g[..., 0] > 0).astype(int))[0]
+    # 6 trials ran: run 1 (pos, pos, neg, pos), run 2 (neg, neg) -> 3 neg, 3 pos
+    assert row == {"method": "m", "trials": 6, "neg": "50.0%", "pos": "50.0%"}
+
+
 def test_chunks_are_as_few_as_the_limit_allows_and_pad_less_than_one_row_per_call():
     for n in (1, 7, 200, 256, 257, 360, 512, 513, 5000):
         for limit in (1, 64, 256):

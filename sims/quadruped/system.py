@@ -157,6 +157,15 @@ class QuadrupedSystem(System):
         lo, hi = jnp.asarray(self.task_low, jnp.float32), jnp.asarray(self.task_high, jnp.float32)
         return jax.random.uniform(key, (3,), minval=lo, maxval=hi)
 
+    # the gait each behaviour runs, for the reports (a class attribute, not a field: no effect on specs)
+    gain_class_kind, gain_class_names = "gait", gait.GAIT_NAMES
+
+    def gain_class(self, gains) -> np.ndarray:
+        """Index into ``gain_class_names`` of the gait that each behaviour (..., 7) runs (the nearest
+        discrete gait to its (phase, offset, bound), as the controller snaps it): (...,) int."""
+        triple = np.asarray(gains, np.float32)[..., 2:5]
+        return np.argmin(((triple[..., None, :] - gait.GAITS) ** 2).sum(-1), axis=-1)
+
     def sample_gains(self, key) -> jax.Array:
         """Random behaviour: continuous dims uniform in ``[sample_low, sample_high]`` (a sub-box of
         the gain box, narrowed where the hand-built controller cannot walk), the gait triple one

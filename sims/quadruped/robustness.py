@@ -70,7 +70,7 @@ def sweep(tunings=None, n_random: int = 128, n_robots: int = 16, seed: int = 0, 
         out.append(np.asarray(st.crashed).reshape(v, n))
     wall = time.perf_counter() - t0
     g_np = np.asarray(g_r)
-    gait_idx = np.argmin(((g_np[:, None, 2:5] - gait.GAITS[None]) ** 2).sum(-1), axis=1)
+    gait_idx = sysm.gain_class(g_np)
     res = []
     for j, tn in enumerate(tunings):
         cr_r, cr_n = out[0][j], out[1][j]

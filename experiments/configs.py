@@ -182,10 +182,11 @@ CONFIGS = {
     ),
     "quadruped": ExperimentConfig(
         system="quadruped",
-        # MJX runs ~33k Go1 physics steps/s here: 1500 x 64 points (6 s each) took 61 min, so the
-        # default is 200 tasks (~12.8k points, 8 min); the paper's size is one flag away
+        # 64 points of 6 s per task; with four Newton iterations per contact solve 200 tasks took 20.1 min
+        # on the 2-core CPU (58 s per 10-task chunk after a 62 s compile), so the default is 180 tasks
+        # (~11.5k points, ~18.5 min); the paper's size is one flag away
         # (`make dataset train eval SYSTEM=quadruped N_TASKS=1500`).
-        n_tasks=200,
+        n_tasks=180,
         chunk_tasks=10,
         hidden=(64, 64, 64),
         n_bases=15,

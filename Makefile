@@ -56,8 +56,12 @@ sweep: $(STAMP)
 smoke: $(STAMP)
 	$(DEVICES_ENV) $(PY) -m experiments.run all --system $(SYSTEM) --smoke --results results/smoke --fresh
 
+# the tests in parallel worker processes (pytest-xdist), one test file per worker at a time so that a
+# file's compiled fixtures are built once; at most 4 workers (each holds its own JAX runtime)
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); echo $$(( n < 4 ? n : 4 )))
+
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow

@@ -182,9 +182,10 @@ CONFIGS = {
     ),
     "quadruped": ExperimentConfig(
         system="quadruped",
-        # 64 points of 6 s per task; with four Newton iterations per contact solve 200 tasks took 20.1 min
-        # on the 2-core CPU (58 s per 10-task chunk after a 62 s compile), so the default is 180 tasks
-        # (~11.5k points, ~18.5 min); the paper's size is one flag away
+        # 64 points of 6 s per task.  With four Newton iterations per contact solve 200 tasks took 20.1 min
+        # on a 2-core CPU (58 s per 10-task chunk after a 62 s compile), over the 20 min limit, so the
+        # default is 180 tasks (~11.5k points); a chunk's time varies with its robots (60-98 s in one run
+        # of these 180 tasks on another 2-core CPU: about 23 min).  The paper's size is one flag away
         # (`make dataset train eval SYSTEM=quadruped N_TASKS=1500`).
         n_tasks=180,
         chunk_tasks=10,

@@ -17,9 +17,8 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def smoke_results(tmp_path_factory):
     out = tmp_path_factory.mktemp("results")
-    # LK-GP has its own tests (tests/test_lkgp.py) and the gradient refinement its own (tests/test_adapt.py);
-    # here each would only add a compile
-    only = "OCCAM,OCCAM (no-meta),OCCAM (context-only)"
+    # LK-GP has its own tests (tests/test_lkgp.py); here it would only add a compile
+    only = "OCCAM,OCCAM (no-meta),OCCAM (context-only),OCCAM + refine"
     assert run.main(["all", "--system", "branin", "--smoke", "--seeds", "2", "--results", str(out),
                      "--no-progress", "--only", only]) == 0
     return out / "branin"

@@ -80,11 +80,15 @@ class Obs(NamedTuple):
     qd: jax.Array  # (12,)
 
 
+def gait_index(triple):
+    """Index into ``GAITS`` of the nearest discrete gait to a continuous triple (..., 3): (...,) int."""
+    d = jnp.sum((jnp.asarray(triple)[..., None, :] - jnp.asarray(GAITS)) ** 2, axis=-1)
+    return jnp.argmin(d, axis=-1)
+
+
 def snap_gait(triple):
     """Nearest discrete gait (phase, offset, bound) to a continuous triple (..., 3)."""
-    g = jnp.asarray(GAITS)
-    d = jnp.sum((triple[..., None, :] - g) ** 2, axis=-1)
-    return g[jnp.argmin(d, axis=-1)]
+    return jnp.asarray(GAITS)[gait_index(triple)]
 
 
 def foot_phases(clock, gait):

@@ -163,8 +163,7 @@ class QuadrupedSystem(System):
     def gain_class(self, gains) -> np.ndarray:
         """Index into ``gain_class_names`` of the gait that each behaviour (..., 7) runs (the nearest
         discrete gait to its (phase, offset, bound), as the controller snaps it): (...,) int."""
-        triple = np.asarray(gains, np.float32)[..., 2:5]
-        return np.argmin(((triple[..., None, :] - gait.GAITS) ** 2).sum(-1), axis=-1)
+        return np.asarray(gait.gait_index(np.asarray(gains, np.float32)[..., 2:5]))
 
     def sample_gains(self, key) -> jax.Array:
         """Random behaviour: continuous dims uniform in ``[sample_low, sample_high]`` (a sub-box of

@@ -88,11 +88,11 @@ def test_interface(sysm):
     tasks = np.asarray(jax.jit(jax.vmap(sysm.sample_task))(keys))
     assert (tasks >= np.array(sysm.task_low) - 1e-6).all() and (tasks <= np.array(sysm.task_high) + 1e-6).all()
     np.testing.assert_allclose(np.asarray(snap_gait(jnp.array([0.4, 0.1, 0.0]))), [0.5, 0.0, 0.0])
-    # the reports' gait of a behaviour is the gait the controller snaps it to
-    b = np.tile(np.asarray(sysm.nominal_gains, np.float32), (64, 1))
-    b[:, 2:5] = np.asarray(jax.random.uniform(keys[0], (64, 3), maxval=0.5))
-    idx = sysm.gain_class(b)
-    np.testing.assert_array_equal(GAITS[idx], np.asarray(snap_gait(jnp.asarray(b[:, 2:5]))))
+    # the reports' gait of a behaviour: each gait's triple, moved by less than half the distance
+    # between gaits, is classed as that gait
+    b = np.tile(np.asarray(sysm.nominal_gains, np.float32), (len(GAITS), 8, 1))
+    b[..., 2:5] = GAITS[:, None, :] + np.asarray(jax.random.uniform(keys[0], (len(GAITS), 8, 3), minval=-0.05, maxval=0.05))
+    np.testing.assert_array_equal(sysm.gain_class(b), np.repeat(np.arange(len(GAITS))[:, None], 8, axis=1))
     assert sysm.gain_class_names[sysm.gain_class(sysm.nominal_gains)] == "trot"
 
 

@@ -108,7 +108,9 @@ class QuadrupedSystem(System):
     # Newton iterations of MuJoCo's contact solve: one leaves it unconverged at low friction (pyramidal
     # cone), where the feet then slide and the robot falls (NOTES.md); 4 matches 8
     solver_iterations: int = 4
-    ls_iterations: int = 5
+    # line-search iterations per Newton iteration: 2 gives the crash outcomes of 5 on the fixed sets at
+    # ~0.8x the wall time; 1 changes them (NOTES.md, "Cost")
+    ls_iterations: int = 2
     crash_height: float = 0.12  # m, trunk height below which the robot has fallen
     crash_tilt: float = 1.0  # rad, trunk tilt (angle of its z axis from vertical) beyond which it fell
     sample_low: tuple[float, ...] = gait.SAMPLE_LOW  # sub-box of the gain box random behaviours come from

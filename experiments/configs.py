@@ -184,8 +184,9 @@ CONFIGS = {
         system="quadruped",
         # 64 points of 6 s per task.  With four Newton iterations per contact solve 200 tasks took 20.1 min
         # on a 2-core CPU (58 s per 10-task chunk after a 62 s compile), over the 20 min limit, so the
-        # default is 180 tasks (~11.5k points); a chunk's time varies with its robots (60-98 s in one run
-        # of these 180 tasks on another 2-core CPU: about 23 min).  The paper's size is one flag away
+        # default is 180 tasks (~11.5k points); a chunk's time varies with its robots and the machine (on
+        # another 2-core CPU, 60-98 s per chunk with five line-search steps, about 23 min; 52-74 s with
+        # two, 20.9 min).  The paper's size is one flag away
         # (`make dataset train eval SYSTEM=quadruped N_TASKS=1500`).
         n_tasks=180,
         chunk_tasks=10,

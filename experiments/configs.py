@@ -293,8 +293,9 @@ PAPER_EVAL_SEEDS = {"quadruped": (0,)}
 # 2-core CPU with one JAX CPU device per core, as `make paper` runs it: one `make paper` in two parts
 # (the benchmarks at 2632d4c, the robots at 6c9c5f2; docs/results.md), with CI runs sharing the CPU
 # during the benchmarks' and the race car's stages.  `paper` prints them as its estimate.  The quadruped's
-# are the earlier simulator's (one Newton iteration per contact solve); the current four cost about 3.7
-# times as much per simulated second (docs/results.md, "`make paper`: time"), not yet measured per stage.
+# are the earlier simulator's (one Newton iteration per contact solve); with the current one an evaluation
+# row takes about 3.6 times as long (9.1 against 2.5 min) and the dataset 3.2 times (docs/results.md,
+# "`make paper`: time"), not yet measured per stage.
 PAPER_MINUTES: dict[str, dict[str, float]] = {
     "branin": {"dataset": 0.1, "train": 0.8, "train-nll": 1.2, "train-baselines": 1.1, "eval": 10.3},
     "hartmann": {"dataset": 0.1, "train": 0.8, "train-nll": 0.7, "train-baselines": 1.0, "eval": 4.5},

@@ -106,8 +106,9 @@ class QuadrupedSystem(System):
     segment_steps: int = 150  # control steps per adaptation interval (3 s)
     initial_segment_steps: int = 150  # the initial (warm-up) segment
     # Newton iterations of MuJoCo's contact solve: one leaves it unconverged at low friction (pyramidal
-    # cone), where the feet then slide and the robot falls (NOTES.md); 4 matches 8
-    solver_iterations: int = 4
+    # cone), where the feet then slide and the robot falls (NOTES.md); 4 matched 8, and 3 matches 4 on
+    # the fixed crash sets and the walking table at ~0.8x the wall time
+    solver_iterations: int = 3
     # line-search iterations per Newton iteration: 2 gives the crash outcomes of 5 on the fixed sets at
     # ~0.8x the wall time; 1 changes them (NOTES.md, "Cost")
     ls_iterations: int = 2

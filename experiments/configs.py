@@ -248,6 +248,12 @@ PAPER_OCCAM_LOSS = {"hartmann": "nll"}
 PAPER_ROWS = {s: ("F-PACOH", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM",
                   "OCCAM (MSE loss)" if PAPER_OCCAM_LOSS.get(s) == "nll" else "OCCAM (NLL loss)")
               for s in PAPER_TRIALS}
+# the robots' rows: supp. Table 11's (Nominal, LK-GP, Reptile, L1-adaptive on the quadrotor, context-only,
+# OCCAM), no-meta, and OCCAM with the paper's search beside the safe mode that the OCCAM row runs.  The
+# gradient-refinement row and the other phase-2 loss's row are `make eval`'s ablations, not the paper's;
+# without them `make paper` runs no `train-nll` on the robots and two evaluation rows fewer per test set
+_TABLE11 = ("Nominal", "LK-GP", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM", "OCCAM (paper)")
+PAPER_ROWS.update({"racecar": _TABLE11, "quadruped": _TABLE11, "quadrotor": ("Nominal", "L1-adaptive") + _TABLE11[1:]})
 
 
 # (beta0, beta_last) of the OCCAM rows' linear schedule at the paper's trial counts, chosen on validation

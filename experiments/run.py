@@ -248,10 +248,11 @@ def evaluate_method(cfg: ExperimentConfig, root: Path, name: str, method: Method
 
 
 def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: list[str] | None = None,
-               out: Path | None = None) -> dict:
+               out: Path | None = None, extras: bool | None = None) -> dict:
     """Every method (or those in ``only``) on ``cfg.test_set``, with the models under ``root``; the
     evaluation files, tables and figures go to ``out`` (default ``root``; another test set than the
-    protocol's gets its own subfolder, so neither overwrites the other)."""
+    protocol's gets its own subfolder, so neither overwrites the other).  ``extras``: run the config's
+    extra experiments (default: when every method runs on the protocol's test set)."""
     system = system_of(cfg)
     models_root, root = root, out or root
     valid = list(method_builders(cfg, root, system))
@@ -274,7 +275,7 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
     write_provenance(cfg, root)
     if system.is_robot:
         write_robot_reports(cfg, root, system, results, params, title)
-        for extra in cfg.extras if not only and root == models_root else ():
+        for extra in cfg.extras if (not only if extras is None else extras) and root == models_root else ():
             extras.run(extra, cfg, root, system, {k: (v.adapters, v.system) for k, v in all_methods.items()},
                        progress)
     else:
@@ -382,8 +383,8 @@ STAGES = {
     "eval": "evaluate every method on the config's test set; tables and figures",
     "eval-ood": "evaluate every method of a robot on its out-of-distribution set -> <folder>/ood/",
     "all": "dataset, train and eval",
-    "paper": "the paper's comparison: dataset, train, train-nll, train-baselines, eval and (robots) eval-ood "
-             "under --protocol paper",
+    "paper": "the paper's comparison under --protocol paper: dataset, train, train-nll (where a row runs the "
+             "NLL model), train-baselines, eval and (robots) eval-ood, with the paper's rows (configs.PAPER_ROWS)",
     "normaliser": "regenerate the system's fixed reporting normaliser (sims/normalisers.json)",
 }
 
@@ -484,13 +485,11 @@ def main(argv=None) -> int:
     distributed.barrier("experiments.run.fresh")
     root.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
-    robot = args.system not in PAPER_TRIALS
-    stages = {"all": ["dataset", "train", "eval"],
-              "paper": ["dataset", "train", "train-nll", "train-baselines", "eval"] + ["eval-ood"] * robot
-              }.get(args.stage, [args.stage])
     only = args.only.split(",") if getattr(args, "only", None) else None
-    if args.stage == "paper" and only is None:
-        only = list(PAPER_ROWS.get(args.system, ())) or None
+    if args.stage == "paper":
+        stages, only = paper_plan(cfg, root, only)
+    else:
+        stages = {"all": ["dataset", "train", "eval"]}.get(args.stage, [args.stage])
     if args.stage == "paper" and distributed.is_main():
         print(paper_estimate(args.system))
     elapsed, run_index = {}, None
@@ -511,7 +510,8 @@ def main(argv=None) -> int:
                 stage_eval(cfg.scaled(test_set="ood"), root, progress, only=only, out=root / "ood")
             else:
                 stage_eval(cfg, root, progress, only=only,
-                           out=None if cfg.test_set == protocol_test_set else root / cfg.test_set)
+                           out=None if cfg.test_set == protocol_test_set else root / cfg.test_set,
+                           extras=True if args.stage == "paper" else None)
             elapsed[stage] = round(time.time() - t0, 1)
             if len(stages) > 1:
                 print(f"[{stage}] stage done in {elapsed[stage]:.0f} s")
@@ -523,6 +523,17 @@ def main(argv=None) -> int:
               f"{args.results}` makes every stage, `--fresh` starts it anew", file=sys.stderr)
         return 2
     return 0
+
+
+def paper_plan(cfg: ExperimentConfig, root: Path, only: list[str] | None = None) -> tuple[list[str], list[str] | None]:
+    """(stages, rows) of ``paper`` for ``cfg`` (under the paper protocol): the system's ``PAPER_ROWS`` that it
+    can have unless ``only`` names rows; ``train-nll`` only where OCCAM or an evaluated row runs the NLL model."""
+    if only is None:
+        builders = method_builders(cfg, root, system_of(cfg))
+        only = [row for row in PAPER_ROWS.get(cfg.system, ()) if row in builders] or None
+    nll = cfg.occam_loss == "nll" or only is None or cfg.loss_variant_row() in only
+    robot = cfg.system not in PAPER_TRIALS
+    return ["dataset", "train"] + ["train-nll"] * nll + ["train-baselines", "eval"] + ["eval-ood"] * robot, only
 
 
 def record_timings(root: Path, command: str, elapsed: dict, run_index: int | None = None) -> int:

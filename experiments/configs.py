@@ -249,10 +249,10 @@ PAPER_ROWS = {s: ("F-PACOH", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)
                   "OCCAM (MSE loss)" if PAPER_OCCAM_LOSS.get(s) == "nll" else "OCCAM (NLL loss)")
               for s in PAPER_TRIALS}
 # the robots' rows: supp. Table 11's (Nominal, LK-GP, Reptile, L1-adaptive on the quadrotor, context-only,
-# OCCAM), no-meta, and OCCAM with the paper's search beside the safe mode that the OCCAM row runs.  The
-# gradient-refinement row and the other phase-2 loss's row are `make eval`'s ablations, not the paper's;
-# without them `make paper` runs no `train-nll` on the robots and two evaluation rows fewer per test set
-_TABLE11 = ("Nominal", "LK-GP", "Reptile", "OCCAM (no-meta)", "OCCAM (context-only)", "OCCAM", "OCCAM (paper)")
+# OCCAM) and OCCAM with the paper's search beside the safe mode that the OCCAM row runs.  No-meta, the
+# gradient-refinement row and the other phase-2 loss's row are `make eval`'s ablations, not Table 11's;
+# without them `make paper` runs no `train-nll` on the robots and three evaluation rows fewer per test set
+_TABLE11 = ("Nominal", "LK-GP", "Reptile", "OCCAM (context-only)", "OCCAM", "OCCAM (paper)")
 PAPER_ROWS.update({"racecar": _TABLE11, "quadruped": _TABLE11, "quadrotor": ("Nominal", "L1-adaptive") + _TABLE11[1:]})
 
 
@@ -296,21 +296,20 @@ PAPER_EVAL_SEEDS = {"quadruped": (0,)}
 
 
 # minutes per stage of `python -m experiments.run paper --system <name>` from scratch on the project's
-# 2-core CPU with one JAX CPU device per core, as `make paper` runs it: one `make paper` in two parts
-# (the benchmarks at 2632d4c, the robots at 6c9c5f2; docs/results.md), with CI runs sharing the CPU
-# during the benchmarks' and the race car's stages.  `paper` prints them as its estimate.  The quadruped's
-# are the earlier simulator's (one Newton iteration per contact solve); with the current one an evaluation
-# row takes about 3.6 times as long (9.1 against 2.5 min) and the dataset 3.2 times (docs/results.md,
-# "`make paper`: time"), not yet measured per stage.
+# 2-core CPU with one JAX CPU device per core, as `make paper` runs it; `paper` prints them as its estimate
+# (docs/results.md, "`make paper`: time").  Measured in one `make paper` in two parts (the benchmarks at
+# 2632d4c, the robots at 6c9c5f2), with CI runs sharing the CPU during the benchmarks' and the race car's
+# stages, except where the rows or the simulator changed since: the race car's and the quadrotor's
+# evaluations are those times scaled to the rows `paper` now runs (6 of 9 and 7 of 10, taking every row
+# as costly as the mean), with no `train-nll`; the quadruped's dataset is the 180-task stage at 3f98588
+# (16.2 min) and each of its evaluations 5 rows of 360 runs and Nominal's 120 at the mean row time of the
+# `quadruped` section's run (7.6 min per 360 runs); its trainings do not run the simulator.
 PAPER_MINUTES: dict[str, dict[str, float]] = {
     "branin": {"dataset": 0.1, "train": 0.8, "train-nll": 1.2, "train-baselines": 1.1, "eval": 10.3},
     "hartmann": {"dataset": 0.1, "train": 0.8, "train-nll": 0.7, "train-baselines": 1.0, "eval": 4.5},
-    "racecar": {"dataset": 1.7, "train": 3.0, "train-nll": 6.9,
-                "train-baselines": 6.5, "eval": 4.6, "eval-ood": 4.0},
-    "quadrotor": {"dataset": 4.4, "train": 3.5, "train-nll": 5.5,
-                  "train-baselines": 8.1, "eval": 6.1, "eval-ood": 11.2},
-    "quadruped": {"dataset": 6.6, "train": 1.0, "train-nll": 0.9,
-                  "train-baselines": 2.3, "eval": 23.7, "eval-ood": 21.8},
+    "racecar": {"dataset": 1.7, "train": 3.0, "train-baselines": 6.5, "eval": 3.1, "eval-ood": 2.7},
+    "quadrotor": {"dataset": 4.4, "train": 3.5, "train-baselines": 8.1, "eval": 4.3, "eval-ood": 7.8},
+    "quadruped": {"dataset": 16.2, "train": 1.0, "train-baselines": 2.3, "eval": 40.6, "eval-ood": 40.6},
 }
 
 

@@ -175,17 +175,15 @@ def test_paper_protocol_is_the_papers_trial_counts_candidates_and_seeds():
 
 def test_paper_runs_the_papers_rows_and_trains_the_nll_model_only_where_a_row_runs_it(tmp_path):
     """supp. Table 10's five rows (with the other loss beside OCCAM) on the benchmarks; Table 11's six rows
-    (L1-adaptive on the quadrotor only), no-meta and the paper's search on the robots, which then need no
-    NLL training; rows named with --only still decide."""
+    (L1-adaptive on the quadrotor only) and the paper's search on the robots, which then need no NLL
+    training; rows named with --only still decide."""
     from experiments.configs import get_config
 
     table11 = {"Nominal", "LK-GP", "Reptile", "OCCAM (context-only)", "OCCAM"}
     for name in ("racecar", "quadrotor", "quadruped"):
         stages, rows = run.paper_plan(get_config(name, protocol="paper"), tmp_path)
         assert stages == ["dataset", "train", "train-baselines", "eval", "eval-ood"]
-        assert table11 <= set(rows) and {"OCCAM (no-meta)", "OCCAM (paper)"} <= set(rows)
-        assert ("L1-adaptive" in rows) == (name == "quadrotor")
-        assert not {"OCCAM + refine", "OCCAM (NLL loss)", "OCCAM (MSE loss)"} & set(rows)
+        assert set(rows) == table11 | {"OCCAM (paper)"} | ({"L1-adaptive"} if name == "quadrotor" else set())
         stages, _ = run.paper_plan(get_config(name, protocol="paper"), tmp_path, ["OCCAM", "OCCAM (NLL loss)"])
         assert "train-nll" in stages
     for name, variant in (("branin", "OCCAM (NLL loss)"), ("hartmann", "OCCAM (MSE loss)")):

@@ -248,10 +248,10 @@ def evaluate_method(cfg: ExperimentConfig, root: Path, name: str, method: Method
 
 
 def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: list[str] | None = None,
-               out: Path | None = None, extras: bool | None = None) -> dict:
+               out: Path | None = None, with_extras: bool | None = None) -> dict:
     """Every method (or those in ``only``) on ``cfg.test_set``, with the models under ``root``; the
     evaluation files, tables and figures go to ``out`` (default ``root``; another test set than the
-    protocol's gets its own subfolder, so neither overwrites the other).  ``extras``: run the config's
+    protocol's gets its own subfolder, so neither overwrites the other).  ``with_extras``: run the config's
     extra experiments (default: when every method runs on the protocol's test set)."""
     system = system_of(cfg)
     models_root, root = root, out or root
@@ -275,7 +275,8 @@ def stage_eval(cfg: ExperimentConfig, root: Path, progress: bool = True, only: l
     write_provenance(cfg, root)
     if system.is_robot:
         write_robot_reports(cfg, root, system, results, params, title)
-        for extra in cfg.extras if (not only if extras is None else extras) and root == models_root else ():
+        run_extras = not only if with_extras is None else with_extras
+        for extra in cfg.extras if run_extras and root == models_root else ():
             extras.run(extra, cfg, root, system, {k: (v.adapters, v.system) for k, v in all_methods.items()},
                        progress)
     else:
@@ -511,7 +512,7 @@ def main(argv=None) -> int:
             else:
                 stage_eval(cfg, root, progress, only=only,
                            out=None if cfg.test_set == protocol_test_set else root / cfg.test_set,
-                           extras=True if args.stage == "paper" else None)
+                           with_extras=True if args.stage == "paper" else None)
             elapsed[stage] = round(time.time() - t0, 1)
             if len(stages) > 1:
                 print(f"[{stage}] stage done in {elapsed[stage]:.0f} s")

@@ -302,14 +302,14 @@ PAPER_EVAL_SEEDS = {"quadruped": (0,)}
 # stages, except where the rows or the simulator changed since: the race car's and the quadrotor's
 # evaluations are those times scaled to the rows `paper` now runs (6 of 9 and 7 of 10, taking every row
 # as costly as the mean), with no `train-nll`; the quadruped's dataset is the 180-task stage at 3f98588
-# (16.2 min) and each of its evaluations 5 rows of 360 runs and Nominal's 120 at the mean row time of the
-# `quadruped` section's run (7.6 min per 360 runs); its trainings do not run the simulator.
+# (16.2 min) and each of its evaluations the 5 rows of 360 runs and Nominal's 120 at their times in the
+# `quadruped` section's run (docs/results.md); its trainings do not run the simulator.
 PAPER_MINUTES: dict[str, dict[str, float]] = {
     "branin": {"dataset": 0.1, "train": 0.8, "train-nll": 1.2, "train-baselines": 1.1, "eval": 10.3},
     "hartmann": {"dataset": 0.1, "train": 0.8, "train-nll": 0.7, "train-baselines": 1.0, "eval": 4.5},
     "racecar": {"dataset": 1.7, "train": 3.0, "train-baselines": 6.5, "eval": 3.1, "eval-ood": 2.7},
     "quadrotor": {"dataset": 4.4, "train": 3.5, "train-baselines": 8.1, "eval": 4.3, "eval-ood": 7.8},
-    "quadruped": {"dataset": 16.2, "train": 1.0, "train-baselines": 2.3, "eval": 40.6, "eval-ood": 40.6},
+    "quadruped": {"dataset": 16.2, "train": 1.0, "train-baselines": 2.3, "eval": 43.7, "eval-ood": 43.7},
 }
 
 

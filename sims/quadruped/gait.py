@@ -134,6 +134,13 @@ def smoothstep(s):
     return s * s * (3.0 - 2.0 * s)
 
 
+def swing_path(lift_xy, td_xy, s, end_slope):
+    """Swing foot xy target at swing progress ``s`` in [0, 1]: the cubic Hermite from ``lift_xy`` to
+    ``td_xy`` whose derivative d/ds is ``end_slope`` at both ends (all (..., 2), ``s`` (..., 1));
+    a smoothstep for ``end_slope`` 0."""
+    return lift_xy + (td_xy - lift_xy) * smoothstep(s) + end_slope * (s * (1.0 - s) * (1.0 - 2.0 * s))
+
+
 # --------------------------------------------------------------------------- controller
 class Tuning(NamedTuple):
     """Fixed inner-loop constants (not tuned by OCCAM)."""
@@ -142,6 +149,10 @@ class Tuning(NamedTuple):
     k_raibert_y: float = 0.175  # s, the same, lateral (capture point sqrt(h / g) at h = 0.3 m)
     td_depth: float = 0.005  # m, the swing ends this far below the ground so the foot lands
     predict: float = 0.5  # stance spring centred this many control periods ahead
+    # s/m: the swing foot's xy target leaves and lands moving at this x |u| u relative to the trunk
+    # (u: the hip's commanded velocity, per axis); 0 = at rest relative to the trunk.  1 makes trot
+    # reach 2 m/s but raises the random-behaviour crash rate (sims/quadruped/NOTES.md, "Swing path")
+    swing_end_speed: float = 0.0
     mu_assumed: float = 0.5  # friction cone the controller keeps its stance forces in
     # one-step balance controller (stance_ctrl="wls")
     kp_z: float = 80.0  # 1/s^2 height PD (acceleration units)
@@ -312,8 +323,8 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     u = v_cmd[None, :] + wz_cmd * jnp.stack([-nom_xy[:, 1], nom_xy[:, 0]], axis=1)  # hip velocity (4, 2)
     v_err = v_head - v_cmd
     td_xy = nom_xy + 0.5 * u * t_stance + jnp.stack([tn.k_raibert * v_err[0], tn.k_raibert_y * v_err[1]])[None, :]
-    sw = smoothstep(s_sw)[:, None]
-    swing_xy = lift_xy + (td_xy - lift_xy) * sw
+    end_slope = tn.swing_end_speed * jnp.abs(u) * u * ((1.0 - DURATION) / freq)  # d/ds = velocity x swing time
+    swing_xy = swing_path(lift_xy, td_xy, s_sw[:, None], end_slope)
     ground = -(obs.height - go1.FOOT_RADIUS)  # foot-centre height of the flat ground in L
     swing_z = ground - tn.td_depth * s_sw + swing_h * jnp.sin(jnp.pi * s_sw)
     swing_p = jnp.concatenate([swing_xy, swing_z[:, None]], axis=1)

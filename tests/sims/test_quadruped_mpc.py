@@ -11,7 +11,7 @@ import scipy.optimize as so
 
 from sims.quadruped import GAITS, GAIT_NAMES
 from sims.quadruped import go1, mpc
-from sims.quadruped.gait import DURATION, Tuning, foot_phases
+from sims.quadruped.gait import DURATION, Tuning, foot_phases, swing_path
 from sims.quadruped.qp import kkt_residual, solve_dense
 
 
@@ -228,3 +228,17 @@ def test_wls_standing_forces_carry_the_weight_inside_the_cone():
     assert (f[:, 2] >= 0).all() and (f[[1, 2]] == 0).all()
     assert (np.linalg.norm(f[:, :2], axis=1) <= tn.mu_assumed * f[:, 2] * (1 + 1e-5) + 1e-4).all()
     assert np.linalg.norm(f[:, :2], axis=1).max() > 1.0  # the velocity error is pushed against
+
+
+# --------------------------------------------------------------------------- the swing path
+def test_swing_path_joins_liftoff_and_foothold_with_the_requested_end_slopes():
+    rng = np.random.default_rng(0)
+    lift, td, slope = (jnp.asarray(rng.normal(size=(4, 2)), jnp.float32) for _ in range(3))
+    path = lambda s, m: swing_path(lift, td, jnp.full((4, 1), s), m)  # noqa: E731
+    np.testing.assert_allclose(path(0.0, slope), lift, atol=1e-6)
+    np.testing.assert_allclose(path(1.0, slope), td, atol=1e-6)
+    d_ds = jax.jacfwd(path)  # (4, 2) derivative along s
+    np.testing.assert_allclose(d_ds(0.0, slope), slope, atol=1e-5)
+    np.testing.assert_allclose(d_ds(1.0, slope), slope, atol=1e-5)
+    s = 0.3
+    np.testing.assert_allclose(path(s, jnp.zeros_like(slope)), lift + (td - lift) * (3 * s**2 - 2 * s**3), atol=1e-6)

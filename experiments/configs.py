@@ -309,7 +309,7 @@ PAPER_MINUTES: dict[str, dict[str, float]] = {
     "hartmann": {"dataset": 0.1, "train": 0.8, "train-nll": 0.7, "train-baselines": 1.0, "eval": 4.5},
     "racecar": {"dataset": 1.7, "train": 3.0, "train-baselines": 6.5, "eval": 3.1, "eval-ood": 2.7},
     "quadrotor": {"dataset": 4.4, "train": 3.5, "train-baselines": 8.1, "eval": 4.3, "eval-ood": 7.8},
-    "quadruped": {"dataset": 16.2, "train": 1.0, "train-baselines": 2.3, "eval": 43.7, "eval-ood": 43.7},
+    "quadruped": {"dataset": 16.2, "train": 1.4, "train-baselines": 7.2, "eval": 59.7, "eval-ood": 43.7},
 }
 
 

@@ -301,9 +301,10 @@ PAPER_EVAL_SEEDS = {"quadruped": (0,)}
 # 2632d4c, the robots at 6c9c5f2), with CI runs sharing the CPU during the benchmarks' and the race car's
 # stages, except where the rows or the simulator changed since: the race car's and the quadrotor's
 # evaluations are those times scaled to the rows `paper` now runs (6 of 9 and 7 of 10, taking every row
-# as costly as the mean), with no `train-nll`; the quadruped's dataset is the 180-task stage at 3f98588
-# (16.2 min) and each of its evaluations the 5 rows of 360 runs and Nominal's 120 at their times in the
-# `quadruped` section's run (docs/results.md); its trainings do not run the simulator.
+# as costly as the mean), with no `train-nll`; the quadruped's trainings and in-distribution evaluation
+# are its `paper` run at 1d8421f, its dataset the 180-task stage at 3f98588 (16.2 min; that `paper` run
+# paused its dataset stage), and its out-of-distribution evaluation the rows' times on that set in the
+# `quadruped` section's run (docs/results.md).
 PAPER_MINUTES: dict[str, dict[str, float]] = {
     "branin": {"dataset": 0.1, "train": 0.8, "train-nll": 1.2, "train-baselines": 1.1, "eval": 10.3},
     "hartmann": {"dataset": 0.1, "train": 0.8, "train-nll": 0.7, "train-baselines": 1.0, "eval": 4.5},

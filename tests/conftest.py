@@ -4,8 +4,9 @@ import sys
 # one BLAS thread: small LAPACK calls (GP solves, Cholesky gradients) run 100x slower with thread contention
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 # the suite is mostly compiling small programs: without LLVM's optimisation passes XLA compiles them
-# faster than the optimised code runs slower (tests/test_adapt.py 83 s -> 55 s, the quadruped and search
-# tests 126 s -> 104 s on a 2-core CPU).  The pipeline and `make bench` keep XLA's default level.
+# faster than the optimised code runs slower (on a 2-core CPU, alone: tests/test_adapt.py 83 s -> 55 s,
+# the quadruped and search tests 126 s -> 104 s, `make test` 857 s -> 578 s).  The pipeline and
+# `make bench` keep XLA's default level.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
 

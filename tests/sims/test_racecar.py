@@ -268,7 +268,7 @@ def test_nominal_gains_drive_training_cars(segments):
         assert np.all((moved >= 75) & (moved <= 80))
 
 
-def test_vmap_matches_single_calls(system, bank):
+def test_vmap_matches_single_calls(system):
     key = jax.random.PRNGKey(3)
     theta = system.params.sample_train(key, (8,))
     gains = system.gains.sample(jax.random.fold_in(key, 1), (8,))
@@ -277,15 +277,15 @@ def test_vmap_matches_single_calls(system, bank):
     # whatever the compiler's optimisation level (over the full 75 the gap reached 7 % in a metric
     # without LLVM's optimisation passes); compare to that tolerance, not bit for bit
     short = dataclasses.replace(system, segment_length=24, task_dim=8)
-    bank = short.task_bank()
+    short_bank = short.task_bank()
 
     def seg(th, g, task):
         return short.run_segment(th, g, task, short.init_state(th, task))
 
-    batched = jax.jit(jax.vmap(seg))(theta, gains, bank)
+    batched = jax.jit(jax.vmap(seg))(theta, gains, short_bank)
     single = jax.jit(seg)
     for i in range(8):
-        one = single(theta[i], gains[i], trk.take(bank, i))
+        one = single(theta[i], gains[i], trk.take(short_bank, i))
         np.testing.assert_allclose(np.asarray(one.metrics), np.asarray(batched.metrics[i]), rtol=1e-2, atol=1e-3)
         assert bool(one.crashed) == bool(batched.crashed[i])
         assert abs(int(one.state.steps) - int(batched.state.steps[i])) <= 2

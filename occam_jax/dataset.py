@@ -46,10 +46,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import PartitionSpec
 
 from occam_jax import distributed
-from occam_jax.sharding import AXIS, batch_mesh, map_sharded, padded_size
+from occam_jax.sharding import map_sharded, padded_size, per_device
 from occam_jax.system import System, option_fields
 
 try:  # one stale-output error type for every stage, where the checkpoint module defines it
@@ -168,10 +167,7 @@ def make_task_generator(system: System, points_per_task: int):
 
 
 def _make_task_generator(system: System, points_per_task: int):
-    spec_ = PartitionSpec(AXIS)
-    local = make_points(system, points_per_task)
-    # check_vma=False: systems' loops start from per-device constants (no cross-device values here)
-    return jax.jit(jax.shard_map(local, mesh=batch_mesh(), in_specs=spec_, out_specs=spec_, check_vma=False))
+    return per_device(jax.jit(make_points(system, points_per_task)))
 
 
 def _chunk_size_found(chunk_dir: Path, n_tasks: int) -> int | None:

@@ -4,8 +4,8 @@ The same code runs on one CPU, on ``--xla_force_host_platform_device_count=4`` f
 devices, on several GPUs, or on N processes joined by ``occam_jax.distributed``: a host
 pytree (the same on every process) is padded to a fixed size that is a multiple of the global
 device count, each process places only the rows of its own devices
-(``jax.make_array_from_callback``), the jitted function follows the placement, and the result
-is gathered back to host numpy on every process.
+(``jax.make_array_from_callback``), every device runs the function on its own rows (a
+``shard_map``), and the result is gathered back to host numpy on every process.
 
     out = map_sharded(fn, batch)             # fn: jitted, maps a leading-axis batch
     out = map_sharded(fn, part, size=256)    # pad every chunk to 256 rows: one compile
@@ -17,6 +17,14 @@ another batch size.  XLA's CPU reductions can: ``jnp.sum`` over a small axis may
 order once a device holds more rows, and chaotic simulators amplify that last bit (the race
 car therefore sums its four wheels in a fixed order).  Elementwise math, gathers and exact
 reductions (min, max, any) do not depend on the batch size.
+
+Why a ``shard_map`` rather than letting ``jit`` partition the batched program: a vmapped
+``while_loop`` (MJX's constraint solver, the race car's segment) runs until every row of the batch
+is done, so once the batch is split, ``jit``'s partitioner all-reduces the loop's condition over
+the devices at every iteration, and each device waits for the other's slowest row at every physics
+step.  Under ``shard_map`` each device loops over its own rows alone.  The per-row arithmetic is the
+same, so the numbers are the same bits; a 120-run quadruped evaluation on two CPU devices runs
+1.5-1.8x faster (``sims/quadruped/NOTES.md``, "Evaluation speed and batch size").
 """
 from __future__ import annotations
 
@@ -98,6 +106,26 @@ def gather(tree):
     return jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), tree)
 
 
+_PER_DEVICE: dict = {}  # (fn, with_shared, device ids) -> jitted shard_map of fn
+
+
+def per_device(fn, with_shared: bool = False):
+    """``fn`` (batched over the leading axis) as one jitted program in which every device of the
+    batch mesh maps its own rows, with no cross-device step: ``shard_map`` with the batch split
+    on the mesh axis and, when ``with_shared``, a first argument replicated.  One device: ``fn``
+    itself, as is a program that ``per_device`` made already.  Cached per (fn, with_shared,
+    devices), so repeated calls compile once."""
+    if jax.device_count() == 1 or any(fn is made for made in _PER_DEVICE.values()):
+        return fn
+    key = (fn, with_shared, tuple(d.id for d in jax.devices()))
+    if key not in _PER_DEVICE:
+        rows = PartitionSpec(AXIS)
+        # check_vma=False: the systems' loops start from per-device constants (no cross-device values)
+        _PER_DEVICE[key] = jax.jit(jax.shard_map(fn, mesh=batch_mesh(), in_specs=(PartitionSpec(), rows) if
+                                                 with_shared else rows, out_specs=rows, check_vma=False))
+    return _PER_DEVICE[key]
+
+
 def map_sharded(fn, tree, size: int | None = None, shared=None):
     """Apply a batched (leading-axis) jitted ``fn`` to ``tree`` sharded over all devices.
 
@@ -110,6 +138,7 @@ def map_sharded(fn, tree, size: int | None = None, shared=None):
     Returns host numpy arrays with the padding removed, on every process.
     """
     placed, n = shard_leading(tree, size)
-    out = fn(placed) if shared is None else fn(replicate(shared), placed)
+    local = per_device(fn, with_shared=shared is not None)
+    out = local(placed) if shared is None else local(replicate(shared), placed)
     out = gather(out)
     return jax.tree.map(lambda x: x[:n], out)

@@ -1,4 +1,5 @@
-"""Dataset generation and evaluation give the same numbers on 1 and on 4 (forced CPU) devices."""
+"""Dataset generation and evaluation give the same numbers on 1 and on 4 (forced CPU) devices, and
+a batched program split over the devices runs without a cross-device step."""
 import os
 import subprocess
 import sys
@@ -24,11 +25,22 @@ SCRIPT = textwrap.dedent("""
     ad = occam(m, SearchConfig(n_samples=64, n_previous=4, beta0=0.5))
     params = s.params.sample_ood(jax.random.PRNGKey(2), (3,))
     ep = evaluate(s, ad, params, jnp.zeros((3, 0)), [0, 1, 2], 4, progress=False)
+    # a vmapped while_loop with a row-dependent trip count: row n sums 0..n-1 = n (n - 1) / 2.  jit's
+    # partitioner all-reduces the loop condition over the devices; per_device's program must not
+    from jax.sharding import NamedSharding, PartitionSpec
+    from occam_jax.sharding import AXIS, batch_mesh, map_sharded, per_device
+    body = lambda c: (c[0] + 1, c[1] + c[0])
+    count = jax.jit(jax.vmap(lambda n: jax.lax.while_loop(lambda c: c[0] < n, body, (0, 0))[1]))
+    ns = np.arange(8, dtype=np.int32) * 3
+    arg = jax.ShapeDtypeStruct((8,), jnp.int32, sharding=NamedSharding(batch_mesh(), PartitionSpec(AXIS)))
+    hlo = lambda f: f.lower(arg).compile().as_text()
     placed = replicate(ad)  # a replicated tree passes through replicate again unmoved
     kept = all(a is b for a, b in zip(jax.tree.leaves(placed), jax.tree.leaves(replicate(placed))))
     np.savez({out!r} + "/out.npz", metrics=data["metrics"], gains=data["gains"], eval_gains=ep.gains,
              eval_reward=ep.reward, n=len(jax.devices()), kept=kept,
-             on_all=all(len(x.sharding.device_set) == len(jax.devices()) for x in jax.tree.leaves(placed)))
+             on_all=all(len(x.sharding.device_set) == len(jax.devices()) for x in jax.tree.leaves(placed)),
+             tri=map_sharded(count, ns), ns=ns, reduce_jit="all-reduce" in hlo(count),
+             reduce_local="all-reduce" in hlo(per_device(count)), rewrapped=per_device(per_device(count)) is per_device(count))
 """)
 
 
@@ -50,5 +62,8 @@ def test_one_and_four_devices_agree(tmp_path):
     one, four = (_result(*r) for r in runs)
     assert int(one["n"]) == 1 and int(four["n"]) == 4
     assert bool(four["kept"]) and bool(four["on_all"])
+    for run in (one, four):
+        np.testing.assert_array_equal(run["tri"], run["ns"] * (run["ns"] - 1) // 2)
+    assert bool(four["reduce_jit"]) and not bool(four["reduce_local"]) and bool(four["rewrapped"])
     for k in ("metrics", "gains", "eval_gains", "eval_reward"):
         np.testing.assert_allclose(one[k], four[k], rtol=1e-5, atol=1e-6, err_msg=k)

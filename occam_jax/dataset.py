@@ -62,9 +62,20 @@ RECIPE = 2  # version of the point recipe and key scheme; part of the fingerprin
 
 
 # -- fingerprints ---------------------------------------------------------------------------
+def _spec_value(value):
+    """A NamedTuple option that names ``_later_fields`` (added after datasets were made, their defaults
+    giving those datasets bit for bit) as the list of its fields less those while at their defaults;
+    any other value unchanged."""
+    later = getattr(type(value), "_later_fields", ())
+    if not (later and isinstance(value, tuple) and hasattr(value, "_fields")):
+        return value
+    return [v for k, v in zip(value._fields, value) if not (k in later and v == type(value)._field_defaults[k])]
+
+
 def system_spec(system: System) -> dict:
     """Every option of a system (:func:`~occam_jax.system.option_fields`), as plain JSON values."""
-    return json.loads(json.dumps(option_fields(system), sort_keys=True, default=repr))
+    options = {k: _spec_value(v) for k, v in option_fields(system).items()}
+    return json.loads(json.dumps(options, sort_keys=True, default=repr))
 
 
 def spec(system: System, n_tasks: int, points_per_task: int, seed: int) -> dict:

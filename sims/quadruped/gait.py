@@ -183,6 +183,15 @@ class Tuning(NamedTuple):
     mpc_yaw_accel: float = 6.0  # rad/s^2, rate limit of the yaw-rate command (MPC)
     mpc_int_max: float = 1.0  # int_max of the MPC controller (its tracking-error offset, m or rad)
 
+    # fields added after datasets were made with this controller, whose defaults give those rollouts bit
+    # for bit: left out of the repr and the dataset spec while at their defaults (the same fingerprints)
+    _later_fields = ("swing_end_speed",)
+
+    def __repr__(self) -> str:
+        shown = {k: v for k, v in self._asdict().items()
+                 if not (k in self._later_fields and v == self._field_defaults[k])}
+        return f"Tuning({', '.join(f'{k}={v!r}' for k, v in shown.items())})"
+
     def mpc_weights(self) -> mpc.MPCWeights:
         return mpc.MPCWeights(self.m_rp, self.m_yaw, self.m_xy, self.m_z, self.m_wxy, self.m_wz, self.m_vxy,
                               self.m_vz, self.m_alpha)

@@ -290,7 +290,10 @@ def test_default_system_fingerprint_has_no_controller():
     spec = dataset.system_spec(sysm)
     assert "controller" not in spec and ", controller=" not in repr(sysm)
     fields = {f.name: getattr(sysm, f.name) for f in dataclasses.fields(sysm) if f.name != "controller"}
-    assert spec == json.loads(json.dumps(fields, sort_keys=True, default=repr))
+    expected = json.loads(json.dumps(fields, sort_keys=True, default=repr))
+    tuning = type(sysm.tuning)  # its fields added later are left out at their defaults (tests/test_dataset.py)
+    expected["tuning"] = [v for k, v in zip(tuning._fields, sysm.tuning) if k not in tuning._later_fields]
+    assert spec == expected
 
 
 def test_learned_controller_in_system(wrapped, smoke):

@@ -304,11 +304,13 @@ PAPER_EVAL_SEEDS = {"quadruped": (0,)}
 # as costly as the mean), with no `train-nll`; the quadruped's trainings are its `paper` run at 1d8421f,
 # its dataset the 180-task stage at 3f98588 (16.2 min; that `paper` run paused its dataset stage), and its
 # two evaluations the `paper` run at 2ef8467 (per-device programs, `occam_jax.sharding`), which found
-# the dataset and trainings up to date.  The other systems' evaluations were not re-measured since.
+# the dataset and trainings up to date; the race car's two evaluations the same kind of `paper` run at
+# eb5ba4c (every `PAPER_ROWS` row, the protocol's safe mode).  The benchmarks' and the quadrotor's
+# evaluations were not re-measured since.
 PAPER_MINUTES: dict[str, dict[str, float]] = {
     "branin": {"dataset": 0.1, "train": 0.8, "train-nll": 1.2, "train-baselines": 1.1, "eval": 10.3},
     "hartmann": {"dataset": 0.1, "train": 0.8, "train-nll": 0.7, "train-baselines": 1.0, "eval": 4.5},
-    "racecar": {"dataset": 1.7, "train": 3.0, "train-baselines": 6.5, "eval": 3.1, "eval-ood": 2.7},
+    "racecar": {"dataset": 1.7, "train": 3.0, "train-baselines": 6.5, "eval": 7.4, "eval-ood": 6.7},
     "quadrotor": {"dataset": 4.4, "train": 3.5, "train-baselines": 8.1, "eval": 4.3, "eval-ood": 7.8},
     "quadruped": {"dataset": 16.2, "train": 1.4, "train-baselines": 7.2, "eval": 40.6, "eval-ood": 37.8},
 }

@@ -40,7 +40,8 @@ SCRIPT = textwrap.dedent("""
              eval_reward=ep.reward, n=len(jax.devices()), kept=kept,
              on_all=all(len(x.sharding.device_set) == len(jax.devices()) for x in jax.tree.leaves(placed)),
              tri=map_sharded(count, ns), ns=ns, reduce_jit="all-reduce" in hlo(count),
-             reduce_local="all-reduce" in hlo(per_device(count)), rewrapped=per_device(per_device(count)) is per_device(count))
+             reduce_local="all-reduce" in hlo(per_device(count)),
+             rewrapped=per_device(per_device(count)) is per_device(count))
 """)
 
 

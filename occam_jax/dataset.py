@@ -49,7 +49,7 @@ import numpy as np
 
 from occam_jax import distributed
 from occam_jax.sharding import map_sharded, padded_size, per_device
-from occam_jax.system import System, option_fields
+from occam_jax.system import System, kept_fields
 
 try:  # one stale-output error type for every stage, where the checkpoint module defines it
     from occam_jax.checkpoint import StaleOutputError
@@ -63,18 +63,15 @@ RECIPE = 2  # version of the point recipe and key scheme; part of the fingerprin
 
 # -- fingerprints ---------------------------------------------------------------------------
 def _spec_value(value):
-    """A NamedTuple option that names ``_later_fields`` (added after datasets were made, their defaults
-    giving those datasets bit for bit) as the list of its fields less those while at their defaults;
-    any other value unchanged."""
-    later = getattr(type(value), "_later_fields", ())
-    if not (later and isinstance(value, tuple) and hasattr(value, "_fields")):
-        return value
-    return [v for k, v in zip(value._fields, value) if not (k in later and v == type(value)._field_defaults[k])]
+    """A NamedTuple option as the list of its :func:`~occam_jax.system.kept_fields`; any other value unchanged."""
+    if isinstance(value, tuple) and hasattr(value, "_fields"):
+        return list(kept_fields(value).values())
+    return value
 
 
 def system_spec(system: System) -> dict:
-    """Every option of a system (:func:`~occam_jax.system.option_fields`), as plain JSON values."""
-    options = {k: _spec_value(v) for k, v in option_fields(system).items()}
+    """Every option of a system (:func:`~occam_jax.system.kept_fields`), as plain JSON values."""
+    options = {k: _spec_value(v) for k, v in kept_fields(system).items()}
     return json.loads(json.dumps(options, sort_keys=True, default=repr))
 
 

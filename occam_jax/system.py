@@ -107,14 +107,22 @@ def named(record_type, theta):
     return record_type(*(theta[..., i] for i in range(len(fields))))
 
 
-def option_fields(system) -> dict:
-    """A system's options, name -> value: its dataclass fields, less those whose metadata sets
-    ``omit_if_none`` while they are None (so adding such an option keeps old fingerprints and reprs);
-    ``vars`` for a system that is not a dataclass."""
-    if not dataclasses.is_dataclass(system):
-        return dict(vars(system))
-    return {f.name: getattr(system, f.name) for f in dataclasses.fields(system)
-            if not (f.metadata.get("omit_if_none") and getattr(system, f.name) is None)}
+def _at_default(value, default) -> bool:
+    return value is default or (type(value) is type(default) and value == default)
+
+
+def kept_fields(record) -> dict:
+    """A record's fields, name -> value, less those added after datasets were made (their defaults giving
+    those datasets bit for bit) while they hold their defaults, so that adding such a field keeps old
+    fingerprints and reprs.  A dataclass marks such a field with metadata ``added_later``, a NamedTuple
+    names them in ``_later_fields``; ``vars`` for any other object."""
+    if dataclasses.is_dataclass(record):
+        return {f.name: getattr(record, f.name) for f in dataclasses.fields(record)
+                if not (f.metadata.get("added_later") and _at_default(getattr(record, f.name), f.default))}
+    if isinstance(record, tuple) and hasattr(record, "_fields"):
+        later, defaults = getattr(record, "_later_fields", ()), record._field_defaults
+        return {k: v for k, v in record._asdict().items() if not (k in later and _at_default(v, defaults[k]))}
+    return dict(vars(record))
 
 
 def stacked(record) -> jax.Array:

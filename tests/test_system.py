@@ -45,3 +45,27 @@ def test_edge_draws_lie_in_the_outer_fraction_of_every_training_range_on_both_si
     assert abs(depth.mean() - 0.05) < 0.005  # uniform in the outer tenth
     with np.testing.assert_raises(ValueError):
         space.sample_edge(jax.random.PRNGKey(0), (2,), fraction=0.7)
+
+
+def test_kept_fields_leave_out_a_later_field_only_while_it_holds_its_default():
+    """A field added later (dataclass metadata ``added_later``, a NamedTuple's ``_later_fields``) is left
+    out at its default and kept at any other value; other fields are always kept."""
+    from typing import NamedTuple
+
+    from occam_jax.system import kept_fields
+
+    @dataclasses.dataclass(frozen=True)
+    class Options:
+        a: int = 1
+        b: float = dataclasses.field(default=0.0, metadata={"added_later": True})
+        c: object = dataclasses.field(default=None, metadata={"added_later": True})
+
+    class Record(NamedTuple):
+        x: float = 2.0
+        y: float = 0.0
+        _later_fields = ("y",)
+
+    assert kept_fields(Options()) == {"a": 1}
+    assert kept_fields(Options(a=1, b=0.5, c="on")) == {"a": 1, "b": 0.5, "c": "on"}
+    assert kept_fields(Record()) == {"x": 2.0} and kept_fields(Record(2.0, 1.0)) == {"x": 2.0, "y": 1.0}
+    assert kept_fields(Record(0.0, 0.0)) == {"x": 0.0}  # x is not a later field: kept at any value

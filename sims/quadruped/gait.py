@@ -34,6 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from occam_jax.system import kept_fields
+
 from ..geometry import euler_rpy, quat_to_rot  # noqa: F401  (quat_to_rot re-exported)
 from . import go1, mpc
 
@@ -184,13 +186,11 @@ class Tuning(NamedTuple):
     mpc_int_max: float = 1.0  # int_max of the MPC controller (its tracking-error offset, m or rad)
 
     # fields added after datasets were made with this controller, whose defaults give those rollouts bit
-    # for bit: left out of the repr and the dataset spec while at their defaults (the same fingerprints)
+    # for bit: left out of the repr and the dataset spec while at their defaults (occam_jax.system.kept_fields)
     _later_fields = ("swing_end_speed",)
 
     def __repr__(self) -> str:
-        shown = {k: v for k, v in self._asdict().items()
-                 if not (k in self._later_fields and v == self._field_defaults[k])}
-        return f"Tuning({', '.join(f'{k}={v!r}' for k, v in shown.items())})"
+        return f"Tuning({', '.join(f'{k}={v!r}' for k, v in kept_fields(self).items())})"
 
     def mpc_weights(self) -> mpc.MPCWeights:
         return mpc.MPCWeights(self.m_rp, self.m_yaw, self.m_xy, self.m_z, self.m_wxy, self.m_wz, self.m_vxy,

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from occam_jax.system import Box, Context, ParamSpace, Segment, System, named, option_fields
+from occam_jax.system import Box, Context, ParamSpace, Segment, System, kept_fields, named
 
 from . import gait, go1
 
@@ -123,7 +123,7 @@ class QuadrupedSystem(System):
     # policy_decimation physics steps, whose initial cstate is controller.init_state() (e.g.
     # ppo.LearnedController); tuning, stance_controller and mpc_* then do not apply.  Left out of the
     # repr and the dataset spec while None, so the default system's fingerprints stay as they were.
-    controller: Any = dataclasses.field(default=None, metadata={"omit_if_none": True})
+    controller: Any = dataclasses.field(default=None, metadata={"added_later": True})
 
     def __post_init__(self):
         if self.decimation < 1 or self.segment_steps < self.history_length:
@@ -136,7 +136,7 @@ class QuadrupedSystem(System):
             raise ValueError("the behaviour sampling box must lie inside the gain box")
 
     def __repr__(self) -> str:
-        shown = option_fields(self)
+        shown = kept_fields(self)
         return f"{type(self).__qualname__}({', '.join(f'{k}={v!r}' for k, v in shown.items())})"
 
     @property

@@ -296,22 +296,18 @@ PAPER_EVAL_SEEDS = {"quadruped": (0,)}
 
 
 # minutes per stage of `python -m experiments.run paper --system <name>` from scratch on the project's
-# 2-core CPU with one JAX CPU device per core, as `make paper` runs it; `paper` prints them as its estimate
-# (docs/results.md, "`make paper`: time").  Measured in one `make paper` in two parts (the benchmarks at
-# 2632d4c, the robots at 6c9c5f2), with CI runs sharing the CPU during the benchmarks' and the race car's
-# stages, except where the rows or the simulator changed since: the race car's and the quadrotor's
-# evaluations are those times scaled to the rows `paper` now runs (6 of 9 and 7 of 10, taking every row
-# as costly as the mean), with no `train-nll`; the quadruped's trainings are its `paper` run at 1d8421f,
-# its dataset the 180-task stage at 3f98588 (16.2 min; that `paper` run paused its dataset stage), and its
-# two evaluations the `paper` run at 2ef8467 (per-device programs, `occam_jax.sharding`), which found
-# the dataset and trainings up to date; the race car's two evaluations the same kind of `paper` run at
-# eb5ba4c (every `PAPER_ROWS` row, the protocol's safe mode).  The benchmarks' and the quadrotor's
-# evaluations were not re-measured since.
+# 2-core CPU with one JAX CPU device per core, as `make paper` runs it, alone; `paper` prints them as its
+# estimate (docs/results.md, "`make paper`: time").  Branin, Hartmann and the quadrotor: one `make paper`
+# in a fresh clone of e66afb9; the race car: `paper` in the same clone, stopped after `eval`, with
+# `eval-ood` from the same kind of run at eb5ba4c; the quadruped: its `paper` run at 1d8421f (trainings),
+# the 180-task dataset stage at 3f98588 and the `paper` run at 2ef8467 (both evaluations, per-device
+# programs).  The CPU's speed varied between measurements (the same physics benchmark ran 2.2x slower
+# at e66afb9 than at 84b796c), so these are the times at each measurement.
 PAPER_MINUTES: dict[str, dict[str, float]] = {
-    "branin": {"dataset": 0.1, "train": 0.8, "train-nll": 1.2, "train-baselines": 1.1, "eval": 10.3},
-    "hartmann": {"dataset": 0.1, "train": 0.8, "train-nll": 0.7, "train-baselines": 1.0, "eval": 4.5},
-    "racecar": {"dataset": 1.7, "train": 3.0, "train-baselines": 6.5, "eval": 7.4, "eval-ood": 6.7},
-    "quadrotor": {"dataset": 4.4, "train": 3.5, "train-baselines": 8.1, "eval": 4.3, "eval-ood": 7.8},
+    "branin": {"dataset": 0.1, "train": 0.9, "train-nll": 1.1, "train-baselines": 0.9, "eval": 8.0},
+    "hartmann": {"dataset": 0.1, "train": 0.7, "train-nll": 0.8, "train-baselines": 1.2, "eval": 4.0},
+    "racecar": {"dataset": 2.3, "train": 2.9, "train-baselines": 16.4, "eval": 8.0, "eval-ood": 6.7},
+    "quadrotor": {"dataset": 9.6, "train": 5.9, "train-baselines": 23.7, "eval": 9.1, "eval-ood": 19.0},
     "quadruped": {"dataset": 16.2, "train": 1.4, "train-baselines": 7.2, "eval": 40.6, "eval-ood": 37.8},
 }
 

@@ -22,9 +22,11 @@ Why a ``shard_map`` rather than letting ``jit`` partition the batched program: a
 ``while_loop`` (MJX's constraint solver, the race car's segment) runs until every row of the batch
 is done, so once the batch is split, ``jit``'s partitioner all-reduces the loop's condition over
 the devices at every iteration, and each device waits for the other's slowest row at every physics
-step.  Under ``shard_map`` each device loops over its own rows alone.  The per-row arithmetic is the
-same, so the numbers are the same bits; a 120-run quadruped evaluation on two CPU devices runs
-1.5-1.8x faster (``sims/quadruped/NOTES.md``, "Evaluation speed and batch size").
+step.  Under ``shard_map`` each device loops over its own rows alone: a 120-run quadruped evaluation
+on two CPU devices runs 1.5-1.8x faster (``sims/quadruped/NOTES.md``, "Evaluation speed and batch
+size").  The per-row arithmetic is the same, but XLA may fuse it differently: the evaluations and the
+quadruped's, race car's and Hartmann's datasets gave the same bits as before, the quadrotor's dataset
+did not (its chaotic flights amplify last-bit differences; ``docs/results.md``).
 """
 from __future__ import annotations
 

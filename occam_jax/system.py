@@ -108,7 +108,13 @@ def named(record_type, theta):
 
 
 def _at_default(value, default) -> bool:
-    return value is default or (type(value) is type(default) and value == default)
+    """``value == default`` as one bool; False where the comparison has no single truth value (an array)."""
+    if value is default:
+        return True
+    try:
+        return bool(value == default)
+    except (TypeError, ValueError):
+        return False
 
 
 def kept_fields(record) -> dict:

@@ -69,3 +69,5 @@ def test_kept_fields_leave_out_a_later_field_only_while_it_holds_its_default():
     assert kept_fields(Options(a=1, b=0.5, c="on")) == {"a": 1, "b": 0.5, "c": "on"}
     assert kept_fields(Record()) == {"x": 2.0} and kept_fields(Record(2.0, 1.0)) == {"x": 2.0, "y": 1.0}
     assert kept_fields(Record(0.0, 0.0)) == {"x": 0.0}  # x is not a later field: kept at any value
+    assert kept_fields(Record(2.0, 0)) == {"x": 2.0}  # an int equal to the float default is the default
+    assert set(kept_fields(Options(b=np.zeros(3)))) == {"a", "b"}  # an array has no single truth value: kept

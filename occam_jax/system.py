@@ -131,6 +131,11 @@ def kept_fields(record) -> dict:
     return dict(vars(record))
 
 
+def kept_repr(record) -> str:
+    """``Name(field=value, ...)`` over :func:`kept_fields`: a repr that adding a later field leaves unchanged."""
+    return f"{type(record).__qualname__}({', '.join(f'{k}={v!r}' for k, v in kept_fields(record).items())})"
+
+
 def stacked(record) -> jax.Array:
     """Inverse of :func:`named`: a parameter NamedTuple of (...) arrays -> (..., P)."""
     return jnp.stack([jnp.asarray(v) for v in record], -1)

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from occam_jax.system import kept_fields
+from occam_jax.system import kept_repr
 
 from ..geometry import euler_rpy, quat_to_rot  # noqa: F401  (quat_to_rot re-exported)
 from . import go1, mpc
@@ -190,7 +190,7 @@ class Tuning(NamedTuple):
     _later_fields = ("swing_end_speed",)
 
     def __repr__(self) -> str:
-        return f"Tuning({', '.join(f'{k}={v!r}' for k, v in kept_fields(self).items())})"
+        return kept_repr(self)
 
     def mpc_weights(self) -> mpc.MPCWeights:
         return mpc.MPCWeights(self.m_rp, self.m_yaw, self.m_xy, self.m_z, self.m_wxy, self.m_wz, self.m_vxy,

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from occam_jax.system import Box, Context, ParamSpace, Segment, System, kept_fields, named
+from occam_jax.system import Box, Context, ParamSpace, Segment, System, kept_repr, named
 
 from . import gait, go1
 
@@ -136,8 +136,7 @@ class QuadrupedSystem(System):
             raise ValueError("the behaviour sampling box must lie inside the gain box")
 
     def __repr__(self) -> str:
-        shown = kept_fields(self)
-        return f"{type(self).__qualname__}({', '.join(f'{k}={v!r}' for k, v in shown.items())})"
+        return kept_repr(self)
 
     @property
     def ctrl_dt(self) -> float:

@@ -1,13 +1,14 @@
 """Meta-training of the comparison baselines (Reptile; F-PACOH on gain-only systems) for the pipeline.
 
 ``python -m experiments.run train-baselines --system NAME`` trains, for every training seed of
-the config in one vmapped program per method, on the same training split and scalers as OCCAM,
-and saves ``<results>/<system>/models/seed_<k>/{reptile,fpacoh}``.  Each saved model records a
+the config in one vmapped program per method (the seed axis split over the CPU devices, as OCCAM's
+training splits it), on the same training split and scalers as OCCAM, and saves ``<results>/<system>/models/seed_<k>/{reptile,fpacoh}``.  Each saved model records a
 fingerprint of the dataset and the method's config; a model whose fingerprint matches is not
 retrained.  The eval stage adds a table row for every baseline whose models exist.
 """
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -16,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from occam_jax import checkpoint, dataset
+from occam_jax import checkpoint, dataset, sharding
 from occam_jax.baselines.fpacoh import FPACOHConfig, f_pacoh, make_fpacoh_train
 from occam_jax.baselines.reptile import PAPER_SIZES, ReptileConfig, make_reptile_train, reptile, reptile_model_config
 from occam_jax.model import Scalers
@@ -58,6 +59,25 @@ def training_split(cfg, system, root: Path) -> tuple[TrainData, Scalers]:
     return train, scalers
 
 
+def train_seeds(b: Baseline, seeds, data: TrainData, scalers: Scalers):
+    """``b``'s (models, losses) for every seed, each leaf with a leading seed axis (host numpy).
+
+    The seeds are split over every device (``occam_jax.sharding``: padded to a multiple of the
+    device count by repeating the last seed; each device trains its own seeds with the data
+    replicated); on one device this is ``jax.vmap(b.train)``.  As in OCCAM's training, the last bits
+    can depend on how many seeds one device holds (XLA's CPU kernels round differently at another
+    batch size), so a run on another device count may give other models."""
+    keys = np.stack([np.asarray(jax.random.PRNGKey(int(s))) for s in seeds])
+    return sharding.map_sharded(_seed_batched(b.train), keys, shared=(data, scalers))
+
+
+@functools.cache
+def _seed_batched(train: Callable) -> Callable:
+    """jit(fn((data, scalers), keys (S, 2)) -> train vmapped over the keys); one object per ``train``."""
+    vmapped = jax.vmap(train, in_axes=(0, None, None))
+    return jax.jit(lambda shared, keys: vmapped(keys, *shared))
+
+
 def _fingerprint(cfg, root: Path, b: Baseline) -> str:
     from experiments.run import fingerprint  # the pipeline's hash (run imports this module)
 
@@ -94,10 +114,8 @@ def stage_train_baselines(cfg, root: Path, system, model_dir: Callable) -> list[
             continue
         if data is None:
             data, scalers = training_split(cfg, system, root)
-        keys = jnp.stack([jax.random.PRNGKey(s) for s in cfg.train_seeds])
         t0 = time.time()
-        models, losses = jax.block_until_ready(jax.vmap(b.train, in_axes=(0, None, None))(keys, data, scalers))
-        losses = np.asarray(losses)
+        models, losses = train_seeds(b, cfg.train_seeds, data, scalers)
         for i, (seed, d) in enumerate(zip(cfg.train_seeds, dirs)):
             model = jax.tree.map(lambda x: x[i], models)
             checkpoint.save_tree(d, model, dict(system=system.name, seed=seed, config=repr(b.config),

@@ -1,5 +1,6 @@
-"""Dataset generation and evaluation give the same numbers on 1 and on 4 (forced CPU) devices, and
-a batched program split over the devices runs without a cross-device step."""
+"""Dataset generation, evaluation and a baseline's seed-split training give the same numbers on 1
+and on 4 (forced CPU) devices, and a batched program split over the devices runs without a
+cross-device step."""
 import os
 import subprocess
 import sys
@@ -34,6 +35,13 @@ SCRIPT = textwrap.dedent("""
     ns = np.arange(8, dtype=np.int32) * 3
     arg = jax.ShapeDtypeStruct((8,), jnp.int32, sharding=NamedSharding(batch_mesh(), PartitionSpec(AXIS)))
     hlo = lambda f: f.lower(arg).compile().as_text()
+    # a baseline's seeds split over the devices (3 seeds: padded to 4 on four devices)
+    from experiments.baselines import baselines, train_seeds
+    from experiments.configs import get_config
+    from occam_jax.train import prepare, raw_fields, split_tasks
+    rep = baselines(get_config("hartmann", smoke=True), s)["reptile"]
+    td, _ = split_tasks(prepare(s, {{k: jnp.asarray(v) for k, v in raw_fields(data).items()}}, sc), 0.2)
+    rep_models, rep_losses = train_seeds(rep, [0, 1, 2], td, sc)
     placed = replicate(ad)  # a replicated tree passes through replicate again unmoved
     kept = all(a is b for a, b in zip(jax.tree.leaves(placed), jax.tree.leaves(replicate(placed))))
     np.savez({out!r} + "/out.npz", metrics=data["metrics"], gains=data["gains"], eval_gains=ep.gains,
@@ -41,7 +49,8 @@ SCRIPT = textwrap.dedent("""
              on_all=all(len(x.sharding.device_set) == len(jax.devices()) for x in jax.tree.leaves(placed)),
              tri=map_sharded(count, ns), ns=ns, reduce_jit="all-reduce" in hlo(count),
              reduce_local="all-reduce" in hlo(per_device(count)),
-             rewrapped=per_device(per_device(count)) is per_device(count))
+             rewrapped=per_device(per_device(count)) is per_device(count), rep_losses=rep_losses,
+             rep_params=np.concatenate([np.reshape(x, (3, -1)) for x in jax.tree.leaves(rep_models.params)], 1))
 """)
 
 
@@ -66,5 +75,6 @@ def test_one_and_four_devices_agree(tmp_path):
     for run in (one, four):
         np.testing.assert_array_equal(run["tri"], run["ns"] * (run["ns"] - 1) // 2)
     assert bool(four["reduce_jit"]) and not bool(four["reduce_local"]) and bool(four["rewrapped"])
-    for k in ("metrics", "gains", "eval_gains", "eval_reward"):
+    assert one["rep_params"].shape[0] == 3 and not np.allclose(one["rep_params"][0], one["rep_params"][1])
+    for k in ("metrics", "gains", "eval_gains", "eval_reward", "rep_losses", "rep_params"):
         np.testing.assert_allclose(one[k], four[k], rtol=1e-5, atol=1e-6, err_msg=k)

@@ -63,9 +63,12 @@ RECIPE = 2  # version of the point recipe and key scheme; part of the fingerprin
 
 # -- fingerprints ---------------------------------------------------------------------------
 def _spec_value(value):
-    """A NamedTuple option as the list of its :func:`~occam_jax.system.kept_fields`; any other value unchanged."""
+    """A NamedTuple option as the list of its :func:`~occam_jax.system.kept_fields`' values, each field
+    added later (kept only off its default) as a ``{name: value}`` entry, so that two such fields set to
+    the same value cannot give the same list; any other value unchanged."""
     if isinstance(value, tuple) and hasattr(value, "_fields"):
-        return list(kept_fields(value).values())
+        later = getattr(value, "_later_fields", ())
+        return [{k: v} if k in later else v for k, v in kept_fields(value).items()]
     return value
 
 

@@ -155,6 +155,7 @@ class Tuning(NamedTuple):
     # (u: the hip's commanded velocity, per axis); 0 = at rest relative to the trunk.  1 makes trot
     # reach 2 m/s but raises the random-behaviour crash rate (sims/quadruped/NOTES.md, "Swing path")
     swing_end_speed: float = 0.0
+    trot_swing_end_speed: float = 0.0  # s/m, added to swing_end_speed while the gait is trot
     mu_assumed: float = 0.5  # friction cone the controller keeps its stance forces in
     # one-step balance controller (stance_ctrl="wls")
     kp_z: float = 80.0  # 1/s^2 height PD (acceleration units)
@@ -187,7 +188,7 @@ class Tuning(NamedTuple):
 
     # fields added after datasets were made with this controller, whose defaults give those rollouts bit
     # for bit: left out of the repr and the dataset spec while at their defaults (occam_jax.system.kept_fields)
-    _later_fields = ("swing_end_speed",)
+    _later_fields = ("swing_end_speed", "trot_swing_end_speed")
 
     def __repr__(self) -> str:
         return kept_repr(self)
@@ -332,7 +333,8 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     u = v_cmd[None, :] + wz_cmd * jnp.stack([-nom_xy[:, 1], nom_xy[:, 0]], axis=1)  # hip velocity (4, 2)
     v_err = v_head - v_cmd
     td_xy = nom_xy + 0.5 * u * t_stance + jnp.stack([tn.k_raibert * v_err[0], tn.k_raibert_y * v_err[1]])[None, :]
-    end_slope = tn.swing_end_speed * jnp.abs(u) * u * ((1.0 - DURATION) / freq)  # d/ds = velocity x swing time
+    end_speed = tn.swing_end_speed + tn.trot_swing_end_speed * (gait_index(b[2:5]) == GAIT_NAMES.index("trot"))
+    end_slope = end_speed * jnp.abs(u) * u * ((1.0 - DURATION) / freq)  # d/ds = velocity x swing time
     swing_xy = swing_path(lift_xy, td_xy, s_sw[:, None], end_slope)
     ground = -(obs.height - go1.FOOT_RADIUS)  # foot-centre height of the flat ground in L
     swing_z = ground - tn.td_depth * s_sw + swing_h * jnp.sin(jnp.pi * s_sw)

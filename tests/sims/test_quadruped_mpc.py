@@ -242,3 +242,26 @@ def test_swing_path_joins_liftoff_and_foothold_with_the_requested_end_slopes():
     np.testing.assert_allclose(d_ds(1.0, slope), slope, atol=1e-5)
     s = 0.3
     np.testing.assert_allclose(path(s, jnp.zeros_like(slope)), lift + (td - lift) * (3 * s**2 - 2 * s**3), atol=1e-6)
+
+
+def test_trot_swing_end_speed_shapes_the_trot_swing_only():
+    """``trot_swing_end_speed`` adds to ``swing_end_speed`` for the trot gait and leaves the others'."""
+    from sims.quadruped.gait import Obs, controller, init_ctrl_state
+
+    obs = Obs(height=jnp.float32(0.3), quat=jnp.array([1.0, 0.0, 0.0, 0.0]), lin_vel=jnp.zeros(3),
+              ang_vel=jnp.zeros(3), q=jnp.asarray(go1.DEFAULT_Q), qd=jnp.zeros(12))
+    freq, dt = 3.0, 0.02
+    # FR (offset 0 in pronk and trot) a quarter into its swing after this step, where the end slopes act
+    clock = DURATION + 0.25 * (1.0 - DURATION) - dt * freq
+    cs = init_ctrl_state(go1.HIP_POS[:, :2])._replace(clock=jnp.float32(clock), stance=jnp.zeros(4, bool))
+    step = jax.jit(lambda b, tn: controller(b, jnp.array([1.0, 0.0, 0.0]), obs, cs, dt, tn, "wls")[0][:3])
+
+    def fr_target(gait, **tuning):
+        b = jnp.concatenate([jnp.array([0.0, freq]), jnp.asarray(GAITS[GAIT_NAMES.index(gait)]), jnp.array([0.08, 0.275])])
+        return np.asarray(step(b, Tuning(**tuning)))
+
+    for gait in ("trot", "pronk"):
+        default, both, trot_only = (fr_target(gait, **t) for t in ({}, dict(swing_end_speed=1.0),
+                                                                    dict(trot_swing_end_speed=1.0)))
+        assert not np.allclose(default, both, atol=1e-4)  # the slope moves the swing target
+        np.testing.assert_array_equal(trot_only, both if gait == "trot" else default)

@@ -20,6 +20,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import os
 import re
 import shutil
 import sys
@@ -481,6 +482,11 @@ def main(argv=None) -> int:
         return 2
     folder = args.system if args.n_tasks is None else f"{args.system}_{args.n_tasks}tasks"
     root = Path(args.results) / (folder if args.protocol == "default" else f"{folder}_{args.protocol}")
+    try:
+        lock = hold_folder(root) if distributed.is_main() else None  # noqa: F841  held until the run ends
+    except RuntimeError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     if args.fresh and root.exists() and distributed.is_main():
         shutil.rmtree(root)
     distributed.barrier("experiments.run.fresh")
@@ -524,6 +530,30 @@ def main(argv=None) -> int:
               f"{args.results}` makes every stage, `--fresh` starts it anew", file=sys.stderr)
         return 2
     return 0
+
+
+def hold_folder(root: Path):
+    """An exclusive lock on the results folder ``root`` for this process's lifetime (``fcntl.flock`` on
+    ``.<name>.lock`` beside it, so ``--fresh`` cannot delete it; released when the returned file is closed
+    or the process ends).  A second run on the same folder would overwrite the first's checkpoints
+    mid-save: it raises RuntimeError naming the folder and the process that holds it."""
+    import fcntl
+
+    root.parent.mkdir(parents=True, exist_ok=True)
+    f = open(root.parent / f".{root.name}.lock", "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "another process"
+        f.close()
+        raise RuntimeError(f"{root} is in use by another run ({holder}); wait for it to finish or pass "
+                           "another --results folder") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"pid {os.getpid()}")
+    f.flush()
+    return f
 
 
 def paper_plan(cfg: ExperimentConfig, root: Path, only: list[str] | None = None) -> tuple[list[str], list[str] | None]:

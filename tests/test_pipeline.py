@@ -1,6 +1,7 @@
 """The command-line pipeline end to end on a tiny Branin, and its error handling."""
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -113,6 +114,18 @@ def test_cli_errors_are_clear(tmp_path, capsys):
     assert run.system_option("bank_size=8") == ("bank_size", 8)
     p = subprocess.run([sys.executable, "-m", "experiments.run", "--help"], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 0 and "train-baselines" in p.stdout  # the real entry point, once
+
+
+def test_a_second_run_on_a_folder_in_use_refuses_and_leaves_it_alone(tmp_path, capsys):
+    args = ["dataset", "--system", "branin", "--smoke", "--results", str(tmp_path), "--no-progress"]
+    held = run.hold_folder(tmp_path / "branin")  # flock: a second open file conflicts as another process's would
+    (tmp_path / "branin" / "keep").mkdir(parents=True)
+    assert run.main(args + ["--fresh"]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "branin") in err and f"pid {os.getpid()}" in err and "in use" in err
+    assert (tmp_path / "branin" / "keep").exists() and not (tmp_path / "branin" / "dataset").exists()
+    held.close()
+    assert run.main(args) == 0 and (tmp_path / "branin" / "dataset" / "dataset.npz").exists()
 
 
 def test_n_tasks_runs_another_dataset_size_in_its_own_folder(tmp_path):

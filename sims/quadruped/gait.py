@@ -155,7 +155,9 @@ class Tuning(NamedTuple):
     # (u: the hip's commanded velocity, per axis); 0 = at rest relative to the trunk.  1 makes trot
     # reach 2 m/s but raises the random-behaviour crash rate (sims/quadruped/NOTES.md, "Swing path")
     swing_end_speed: float = 0.0
-    trot_swing_end_speed: float = 0.0  # s/m, added to swing_end_speed while the gait is trot
+    # s/m, added to swing_end_speed while the gait is trot: 1.25 makes trot reach 2 m/s and leaves the
+    # other gaits as they are (NOTES.md, "Swing path"; the candidate default)
+    trot_swing_end_speed: float = 0.0
     mu_assumed: float = 0.5  # friction cone the controller keeps its stance forces in
     # one-step balance controller (stance_ctrl="wls")
     kp_z: float = 80.0  # 1/s^2 height PD (acceleration units)

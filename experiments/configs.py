@@ -298,16 +298,16 @@ PAPER_EVAL_SEEDS = {"quadruped": (0,)}
 # minutes per stage of `python -m experiments.run paper --system <name>` from scratch on the project's
 # 2-core CPU with one JAX CPU device per core, as `make paper` runs it, alone; `paper` prints them as its
 # estimate (docs/results.md, "`make paper`: time").  Branin, Hartmann and the quadrotor: one `make paper`
-# in a fresh clone of 1d8a4ce; the race car: `paper` in a fresh clone of e66afb9, stopped after `eval`,
-# with `eval-ood` from the same kind of run at eb5ba4c; the quadruped: its `paper` run at 1d8421f
+# in a fresh clone of 1d8a4ce; the race car: `make paper PAPER_SYSTEMS=racecar` in a fresh clone of
+# 4e0bd7d; the quadruped: its `paper` run at 1d8421f
 # (trainings), the 180-task dataset stage at 3f98588 and the `paper` run at 2ef8467 (both evaluations).
 # The CPU's speed varied between measurements (the same code's stages other than the baselines' took
-# 1.3x (Branin, Hartmann) to 1.8x (quadrotor) as long at e66afb9 as at 1d8a4ce), so these are the times
+# 1.3x (Branin, Hartmann) to 1.9x (race car) as long at e66afb9 as at 1d8a4ce), so these are the times
 # at each measurement.
 PAPER_MINUTES: dict[str, dict[str, float]] = {
     "branin": {"dataset": 0.1, "train": 0.7, "train-nll": 1.1, "train-baselines": 0.6, "eval": 6.2},
     "hartmann": {"dataset": 0.1, "train": 0.6, "train-nll": 0.7, "train-baselines": 0.7, "eval": 2.9},
-    "racecar": {"dataset": 2.3, "train": 2.9, "train-baselines": 16.4, "eval": 8.0, "eval-ood": 6.7},
+    "racecar": {"dataset": 1.2, "train": 1.9, "train-baselines": 5.3, "eval": 4.1, "eval-ood": 3.3},
     "quadrotor": {"dataset": 6.3, "train": 4.6, "train-baselines": 6.9, "eval": 4.8, "eval-ood": 8.1},
     "quadruped": {"dataset": 16.2, "train": 1.4, "train-baselines": 7.2, "eval": 40.6, "eval-ood": 37.8},
 }

@@ -483,10 +483,19 @@ def main(argv=None) -> int:
     folder = args.system if args.n_tasks is None else f"{args.system}_{args.n_tasks}tasks"
     root = Path(args.results) / (folder if args.protocol == "default" else f"{folder}_{args.protocol}")
     try:
-        lock = hold_folder(root) if distributed.is_main() else None  # noqa: F841  held until the run ends
+        lock = hold_folder(root) if distributed.is_main() else None
     except RuntimeError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    try:
+        return run_stages(args, cfg, root, protocol_test_set)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def run_stages(args, cfg: ExperimentConfig, root: Path, protocol_test_set: str) -> int:
+    """The stages of ``args.stage`` under ``root`` (the folder ``main`` holds); returns the exit code."""
     if args.fresh and root.exists() and distributed.is_main():
         shutil.rmtree(root)
     distributed.barrier("experiments.run.fresh")

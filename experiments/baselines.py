@@ -4,7 +4,8 @@
 the config in one vmapped program per method (the seed axis split over the CPU devices, as OCCAM's
 training splits it), on the same training split and scalers as OCCAM, and saves
 ``<results>/<system>/models/seed_<k>/{reptile,fpacoh}``.  Each saved model records a fingerprint
-of the dataset and the method's config; a model whose fingerprint matches is not retrained.  The eval stage adds a table row for every baseline whose models exist.
+of the dataset and the method's config; a model whose fingerprint matches is not retrained.  The
+eval stage adds a table row for every baseline whose models exist.
 """
 from __future__ import annotations
 

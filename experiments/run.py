@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
@@ -546,8 +547,6 @@ def hold_folder(root: Path):
     ``.<name>.lock`` beside it, so ``--fresh`` cannot delete it; released when the returned file is closed
     or the process ends).  A second run on the same folder would overwrite the first's checkpoints
     mid-save: it raises RuntimeError naming the folder and the process that holds it."""
-    import fcntl
-
     root.parent.mkdir(parents=True, exist_ok=True)
     f = open(root.parent / f".{root.name}.lock", "a+")
     try:

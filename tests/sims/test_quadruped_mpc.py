@@ -257,7 +257,8 @@ def test_trot_swing_end_speed_shapes_the_trot_swing_only():
     step = jax.jit(lambda b, tn: controller(b, jnp.array([1.0, 0.0, 0.0]), obs, cs, dt, tn, "wls")[0][:3])
 
     def fr_target(gait, **tuning):
-        b = jnp.concatenate([jnp.array([0.0, freq]), jnp.asarray(GAITS[GAIT_NAMES.index(gait)]), jnp.array([0.08, 0.275])])
+        triple = jnp.asarray(GAITS[GAIT_NAMES.index(gait)])
+        b = jnp.concatenate([jnp.array([0.0, freq]), triple, jnp.array([0.08, 0.275])])
         return np.asarray(step(b, Tuning(**tuning)))
 
     for gait in ("trot", "pronk"):

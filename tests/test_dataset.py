@@ -121,22 +121,22 @@ def test_fingerprint_is_a_hash_of_system_options_sizes_and_seed(tmp_path):
 
 
 def test_an_option_field_added_later_keeps_old_fingerprints_at_its_default():
-    """The quadruped's Tuning gained ``swing_end_speed`` and ``trot_swing_end_speed`` (0: the earlier
-    controller bit for bit): at 0 the spec and repr are those of a Tuning without the fields; any other
-    value changes the fingerprint."""
+    """The quadruped's Tuning gained ``swing_end_speed`` (0: the earlier controller bit for bit): at 0
+    the spec and repr are those of a Tuning without it; any other value changes the fingerprint, as
+    does any ordinary field's (the trot swing slope and the swing-leg reaction, whose defaults changed
+    the rollouts)."""
     from sims.quadruped.gait import Tuning
 
-    later = ("swing_end_speed", "trot_swing_end_speed")
     quadruped = get_system("quadruped")
     tuning = dataset.system_spec(quadruped)["tuning"]
-    without = [v for k, v in zip(Tuning._fields, Tuning()) if k not in later]
-    assert tuning == without and not any(k in repr(quadruped) for k in later)
+    assert tuning == [v for k, v in zip(Tuning._fields, Tuning()) if k != "swing_end_speed"]
+    assert "swing_end_speed=" not in repr(quadruped).replace("trot_swing_end_speed=", "")
     prints = {dataset.make_fingerprint(quadruped, 8, 4, 0)}
-    for k in later:
-        fast = get_system("quadruped", tuning=Tuning(**{k: 1.0}))
-        assert f"{k}=1.0" in repr(fast) and len(dataset.system_spec(fast)["tuning"]) == len(Tuning._fields) - 1
-        prints.add(dataset.make_fingerprint(fast, 8, 4, 0))
-    assert len(prints) == 3
+    for k in ("swing_end_speed", "trot_swing_end_speed", "m_swing"):
+        other = get_system("quadruped", tuning=Tuning(**{k: 0.5}))
+        assert f"{k}=0.5" in repr(other) and len(dataset.system_spec(other)["tuning"]) == len(Tuning._fields) - (k != "swing_end_speed")
+        prints.add(dataset.make_fingerprint(other, 8, 4, 0))
+    assert len(prints) == 4
 
 
 def test_stale_fingerprint_refuses_with_one_line_naming_folder_and_fix(tmp_path):

@@ -155,9 +155,9 @@ class Tuning(NamedTuple):
     # (u: the hip's commanded velocity, per axis); 0 = at rest relative to the trunk.  1 makes trot
     # reach 2 m/s but raises the random-behaviour crash rate (sims/quadruped/NOTES.md, "Swing path")
     swing_end_speed: float = 0.0
-    # s/m, added to swing_end_speed while the gait is trot: 1.25 makes trot reach 2 m/s and leaves the
-    # other gaits as they are (NOTES.md, "Swing path"; the candidate default)
-    trot_swing_end_speed: float = 0.0
+    # s/m, added to swing_end_speed while the gait is trot: makes trot reach 2 m/s and leaves the other
+    # gaits as they are (NOTES.md, "Swing path"; 0 = the smoothstep, which trots at 1.48 m/s there)
+    trot_swing_end_speed: float = 1.25
     mu_assumed: float = 0.5  # friction cone the controller keeps its stance forces in
     # one-step balance controller (stance_ctrl="wls")
     kp_z: float = 80.0  # 1/s^2 height PD (acceleration units)
@@ -187,10 +187,14 @@ class Tuning(NamedTuple):
     mpc_accel: float = 3.0  # m/s^2, rate limit of the linear velocity command (MPC)
     mpc_yaw_accel: float = 6.0  # rad/s^2, rate limit of the yaw-rate command (MPC)
     mpc_int_max: float = 1.0  # int_max of the MPC controller (its tracking-error offset, m or rad)
+    # kg m per leg, the legs' reaction to their own motion in the MPC's model (mpc.swing_reaction;
+    # MuJoCo's value for a lateral foot motion is 0.079); 0 = none, and the lateral pronk falls
+    # (NOTES.md, "Swing-leg reaction")
+    m_swing: float = 0.15
 
     # fields added after datasets were made with this controller, whose defaults give those rollouts bit
     # for bit: left out of the repr and the dataset spec while at their defaults (occam_jax.system.kept_fields)
-    _later_fields = ("swing_end_speed", "trot_swing_end_speed")
+    _later_fields = ("swing_end_speed",)
 
     def __repr__(self) -> str:
         return kept_repr(self)
@@ -198,6 +202,13 @@ class Tuning(NamedTuple):
     def mpc_weights(self) -> mpc.MPCWeights:
         return mpc.MPCWeights(self.m_rp, self.m_yaw, self.m_xy, self.m_z, self.m_wxy, self.m_wz, self.m_vxy,
                               self.m_vz, self.m_alpha)
+
+
+def swing_end_slope(b, u, freq, tn: Tuning):
+    """(4, 2) end slope d/ds of the swing path (:func:`swing_path`): the end speed of ``tn`` x |u| u
+    times the swing time (u (4, 2): the hips' commanded velocities)."""
+    end_speed = tn.swing_end_speed + tn.trot_swing_end_speed * (gait_index(b[2:5]) == GAIT_NAMES.index("trot"))
+    return end_speed * jnp.abs(u) * u * ((1.0 - DURATION) / freq)
 
 
 def init_ctrl_state(foot_pos=None, horizon: int = mpc.HORIZON) -> CtrlState:
@@ -246,8 +257,10 @@ def mpc_plan(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float = 0
                      height=obs.height, feet=feet, stance=stance, phase=ph, freq=freq,
                      touchdown=nom_xy + 0.5 * u * (DURATION / freq), v_cmd=v_cmd, wz_cmd=wz_cmd,
                      h_des=BASE_HEIGHT + b[0], offset=cstate.v_int)
+    n = cstate.lam.shape[0]
+    moments = mpc.swing_reaction(ph, freq, u, swing_end_slope(b, u, freq, tn), tn.m_swing, n=n, duration=DURATION)
     prob = mpc.build_problem(inp, tn.mpc_weights(), go1.TOTAL_MASS, tn.m_inertia * mpc.srb_inertia(), tn.mu_assumed,
-                           n=cstate.lam.shape[0], duration=DURATION, rock=tn.m_rock)
+                           n=n, duration=DURATION, rock=tn.m_rock, moments=moments)
     sol = mpc.solve(prob, lam0=cstate.lam, iters=iters)
     f_plan = jnp.einsum("ij,skj->ski", Rz, sol.forces)  # heading -> world
     return cstate._replace(f_plan=f_plan, c_plan=stance, lam=sol.lam)
@@ -335,8 +348,7 @@ def controller(behaviour, command, obs: Obs, cstate: CtrlState, ctrl_dt: float =
     u = v_cmd[None, :] + wz_cmd * jnp.stack([-nom_xy[:, 1], nom_xy[:, 0]], axis=1)  # hip velocity (4, 2)
     v_err = v_head - v_cmd
     td_xy = nom_xy + 0.5 * u * t_stance + jnp.stack([tn.k_raibert * v_err[0], tn.k_raibert_y * v_err[1]])[None, :]
-    end_speed = tn.swing_end_speed + tn.trot_swing_end_speed * (gait_index(b[2:5]) == GAIT_NAMES.index("trot"))
-    end_slope = end_speed * jnp.abs(u) * u * ((1.0 - DURATION) / freq)  # d/ds = velocity x swing time
+    end_slope = swing_end_slope(b, u, freq, tn)
     swing_xy = swing_path(lift_xy, td_xy, s_sw[:, None], end_slope)
     ground = -(obs.height - go1.FOOT_RADIUS)  # foot-centre height of the flat ground in L
     swing_z = ground - tn.td_depth * s_sw + swing_h * jnp.sin(jnp.pi * s_sw)

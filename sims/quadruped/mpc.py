@@ -19,7 +19,8 @@ f = E lam, lam >= 0 (E's columns (+-mu, 0, 1), (0, +-mu, 1)), so the pyramid and
 by construction and the QP has box constraints only; feet out of contact at a step have no
 columns (their lam stay 0).  Cost: the state cost plus alpha ||lam||^2.  The roll/pitch
 reference is a fraction of the trunk's free rocking on the gait's support line
-(:func:`rocking_reference`; zero for trot and pronk).
+(:func:`rocking_reference`; zero for trot and pronk).  The legs' reaction to their own planned
+motion relative to the trunk (:func:`swing_reaction`) enters the free response as known moments.
 """
 from __future__ import annotations
 
@@ -183,10 +184,32 @@ def rocking_reference(r, contact, mass, inv_i, psi, dt):
     return periodic_integrals(ang, dt)
 
 
+def swing_reaction(phase, freq, u, end_slope, k_leg, n: int = HORIZON, duration: float = 0.5):
+    """Moments (N, 3), heading frame, that the legs' motion relative to the trunk puts on it over
+    the horizon: each leg's foot moves at -u_i while in stance and along the swing path
+    (:func:`gait.swing_path` with its steady-state step u_i T_stance and ``end_slope`` (4, 2))
+    while in swing; a foot acceleration a (relative to the trunk) takes -``k_leg`` x (a_y, -a_x, 0)
+    out of the trunk's angular momentum (``k_leg``, kg m: the legs' moving mass times its depth
+    below the centre of mass, per unit of foot displacement; their yaw moments are left out).
+    phase (4,), u (4, 2)."""
+    dt = 1.0 / (freq * n)
+    t = jnp.arange(n + 1, dtype=jnp.float32) * dt  # step boundaries
+    ph = jnp.mod(phase[None, :] + t[:, None] * freq, 1.0)  # (N+1, 4)
+    s = jnp.clip((ph - duration) / (1.0 - duration), 0.0, 1.0)[..., None]
+    swing = (ph >= duration)[..., None]
+    step = u * (duration / freq)  # (4, 2) lift-off to touchdown
+    ds_dt = freq / (1.0 - duration)
+    v_swing = (step * 6.0 * s * (1.0 - s) + end_slope * (1.0 - 6.0 * s + 6.0 * s * s)) * ds_dt
+    v_rel = jnp.where(swing, v_swing, -u[None])  # (N+1, 4, 2)
+    a = jnp.sum(jnp.diff(v_rel, axis=0), axis=1) / dt  # (N, 2), summed over the legs
+    return -k_leg * jnp.stack([a[:, 1], -a[:, 0], jnp.zeros_like(a[:, 0])], axis=1)
+
+
 def build_problem(inp: MPCInput, weights: MPCWeights, mass: float, inertia, mu, n: int = HORIZON,
-                  duration: float = 0.5, rock=0.0) -> MPCProblem:
+                  duration: float = 0.5, rock=0.0, moments=None) -> MPCProblem:
     """The condensed QP for ``inp``; its roll/pitch reference is ``rock`` x :func:`rocking_reference`
-    (0 = a level trunk)."""
+    (0 = a level trunk); ``moments`` (N, 3), heading frame, are known moments on the trunk at each
+    step besides the feet's (:func:`swing_reaction`; None = none)."""
     dt = 1.0 / (inp.freq * n)
     k = jnp.arange(n, dtype=jnp.float32)
     t_mid = (k + 0.5) * dt  # step midpoints (contact schedule, foot positions)
@@ -228,6 +251,11 @@ def build_problem(inp: MPCInput, weights: MPCWeights, mass: float, inertia, mu, 
     v0 = jnp.concatenate([inp.vel, inp.omega])
     v_free = v0[None, :] + grav[None, :] * t_end[:, None]  # (N, 6)
     p_free = p0[None, :] + v0[None, :] * t_end[:, None] + 0.5 * grav[None, :] * t_end[:, None] ** 2
+    if moments is not None:
+        a_known = jax.vmap(lambda m_k, p_k: inv_i @ rot_z(p_k).T @ m_k)(moments, psi)  # (N, 3)
+        a_known = jnp.concatenate([jnp.zeros((n, 3)), a_known], axis=1)
+        v_free = v_free + dt * (g1 @ a_known)
+        p_free = p_free + dt**2 * (g2 @ a_known)
     pc_end = jax.vmap(lambda t: arc_displacement(inp.v_cmd, inp.wz_cmd, t))(t_end)
     vc_end = jax.vmap(lambda t: rot_z(inp.wz_cmd * t)[:2, :2] @ inp.v_cmd)(t_end)
     zeros = jnp.zeros((n,))

@@ -228,9 +228,7 @@ def test_vmap_equals_single_call(sysm, batch):
 
 # the walking criteria (issue): each gait, other knobs nominal, nominal robot, 10 s from rest on every
 # test command with speed <= 1 m/s (trot also (2, 0, 0) and (1, 0, 2)): no fall, mean forward speed
-# after the first second within 0.15 m/s of the command.  Cases that do not meet it yet (NOTES.md's
-# walking table) are expected failures.
-KNOWN_MISSES = {("pronk", (0.0, 0.5, 0.0)), ("trot", (2.0, 0.0, 0.0))}
+# after the first second within 0.15 m/s of the command (NOTES.md's walking table).
 CASES = [(GAIT_NAMES[g], tuple(float(x) for x in c)) for g, c in gait_cases()]
 
 
@@ -247,8 +245,7 @@ def criteria(sysm):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.xfail(reason="not met yet (NOTES.md)", strict=False))
-                                  if c in KNOWN_MISSES else c for c in CASES], ids=lambda c: f"{c[0]}-{c[1]}")
+@pytest.mark.parametrize("case", CASES, ids=lambda c: f"{c[0]}-{c[1]}")
 def test_gait_walks_10s_and_tracks_speed(criteria, case):
     fell, vx = criteria[case]
     assert not fell, case

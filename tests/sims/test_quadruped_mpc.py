@@ -262,7 +262,81 @@ def test_trot_swing_end_speed_shapes_the_trot_swing_only():
         return np.asarray(step(b, Tuning(**tuning)))
 
     for gait in ("trot", "pronk"):
-        default, both, trot_only = (fr_target(gait, **t) for t in ({}, dict(swing_end_speed=1.0),
+        smooth = dict(trot_swing_end_speed=0.0)
+        default, both, trot_only = (fr_target(gait, **t) for t in (smooth, dict(smooth, swing_end_speed=1.0),
                                                                     dict(trot_swing_end_speed=1.0)))
         assert not np.allclose(default, both, atol=1e-4)  # the slope moves the swing target
         np.testing.assert_array_equal(trot_only, both if gait == "trot" else default)
+
+
+# --------------------------------------------------------------------------- the swing legs' reaction
+def test_swing_reaction_is_minus_the_rate_of_the_legs_momentum_along_the_planned_paths():
+    """Each foot moves at -u in stance and along :func:`swing_path` (steady-state step u T_stance) in
+    swing: the moments are -k d/dt (v_y, -v_x) of those velocities (autodiff of the path), they cancel
+    over a whole gait cycle, and feet that stay in stance over a step add none."""
+    freq, n, k = 3.0, 10, 0.2
+    rng = np.random.default_rng(0)
+    phase = jnp.asarray(rng.uniform(0, 1, 4), jnp.float32)
+    u = jnp.asarray(rng.normal(size=(4, 2)), jnp.float32)
+    slope = jnp.asarray(0.1 * rng.normal(size=(4, 2)), jnp.float32)
+    moments = np.asarray(mpc.swing_reaction(phase, freq, u, slope, k, n=n, duration=DURATION))
+    dt = 1.0 / (freq * n)
+    step = u * (DURATION / freq)
+
+    def v_rel(t):  # (4, 2) foot velocity relative to the trunk at time t
+        ph = jnp.mod(phase + t * freq, 1.0)
+        s = lambda tt: (jnp.mod(phase + tt * freq, 1.0) - DURATION) / (1.0 - DURATION)  # noqa: E731
+        pos = lambda tt: swing_path(-step / 2, step / 2, s(tt)[:, None], slope)  # noqa: E731
+        return jnp.where((ph >= DURATION)[:, None], jax.jacfwd(pos)(t), -u)
+
+    v = np.stack([np.asarray(v_rel(jnp.float32(j * dt))) for j in range(n + 1)]).sum(1)  # (N+1, 2)
+    a = np.diff(v, axis=0) / dt
+    np.testing.assert_allclose(moments, -k * np.stack([a[:, 1], -a[:, 0], 0 * a[:, 0]], 1), rtol=1e-3, atol=1e-2)
+    np.testing.assert_allclose(moments.sum(0) * dt, 0.0, atol=1e-4)  # a periodic motion: no net impulse
+    # all four feet down from phase 0 to 0.5: the steps before the lift-off carry no moment
+    standing = np.asarray(mpc.swing_reaction(jnp.zeros(4), freq, u, slope, k, n=n, duration=DURATION))
+    np.testing.assert_allclose(standing[:4], 0.0, atol=1e-4)
+    assert np.abs(standing[4:]).max() > 1.0
+
+
+def test_swing_reaction_sign_matches_mujocos_leg_momentum():
+    """A foot moving sideways at v (trunk at rest) gives the legs a roll angular momentum +k v about
+    the whole robot's centre of mass in MuJoCo (k > 0, the order of the default ``m_swing``); so
+    speeding the feet up sideways takes it from the trunk: the modelled roll moment is negative."""
+    import mujoco
+
+    from sims.quadruped.gait import leg_fk, leg_ik
+
+    m = go1.mj_model()
+    d = mujoco.MjData(m)
+    i = 0
+    foot = np.array([go1.HIP_POS[i, 0], go1.SIDE[i] * 0.1375, -(0.30 - go1.FOOT_RADIUS)])
+    q = np.asarray(leg_ik(jnp.asarray(foot - go1.HIP_POS[i]), float(go1.SIDE[i])))
+    d.qpos[:7] = [0.0, 0.0, 0.30, 1.0, 0.0, 0.0, 0.0]
+    d.qpos[7 + 3 * i:10 + 3 * i] = q
+    J = np.asarray(jax.jacfwd(lambda qq: leg_fk(qq, float(go1.SIDE[i])))(jnp.asarray(q)))
+    d.qvel[6 + 3 * i:9 + 3 * i] = np.linalg.solve(J, [0.0, 1.0, 0.0])  # the foot at 1 m/s sideways
+    mujoco.mj_forward(m, d)
+    mujoco.mj_subtreeVel(m, d)
+    k_roll = float(d.subtree_angmom[1][0])
+    assert 0.5 * Tuning().m_swing < k_roll < 2.0 * Tuning().m_swing
+    # all four feet leave stance together and speed up sideways (+y): the trunk's roll moment is < 0
+    u = jnp.tile(jnp.array([[0.0, 0.5]], jnp.float32), (4, 1))
+    moments = mpc.swing_reaction(jnp.full(4, DURATION + 0.01), 3.0, u, jnp.zeros((4, 2)), k_roll, n=10)
+    assert float(moments[0, 0]) < 0.0 and abs(float(moments[0, 1])) < 1e-6
+
+
+def test_known_moments_enter_the_free_response_as_a_double_integral():
+    """A constant known roll moment M over the horizon moves the predicted roll at step end t by
+    (I^-1 M)_x t^2 / 2 and the roll rate by (I^-1 M)_x t, the forces unchanged."""
+    inp = _input(np.ones(4, bool), np.zeros(4))
+    inertia = mpc.srb_inertia()
+    M = np.array([2.0, 0.0, 0.0], np.float32)
+    args = (inp, Tuning().mpc_weights(), go1.TOTAL_MASS, inertia, 0.6)
+    plain = mpc.build_problem(*args)
+    pushed = mpc.build_problem(*args, moments=jnp.tile(jnp.asarray(M), (mpc.HORIZON, 1)))
+    alpha = np.linalg.solve(inertia, M)
+    t = (np.arange(mpc.HORIZON) + 1.0) * float(plain.dt)
+    np.testing.assert_allclose(np.asarray(pushed.p_err - plain.p_err)[:, 3:], 0.5 * np.outer(t**2, alpha), rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(pushed.v_err - plain.v_err)[:, 3:], np.outer(t, alpha), rtol=1e-4, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(pushed.me), np.asarray(plain.me))

@@ -189,9 +189,8 @@ def swing_reaction(phase, freq, u, end_slope, k_leg, n: int = HORIZON, duration:
     the horizon: each leg's foot moves at -u_i while in stance and along the swing path
     (:func:`gait.swing_path` with its steady-state step u_i T_stance and ``end_slope`` (4, 2))
     while in swing; a foot acceleration a (relative to the trunk) takes -``k_leg`` x (a_y, -a_x, 0)
-    out of the trunk's angular momentum (``k_leg``, kg m: the legs' moving mass times its depth
-    below the centre of mass, per unit of foot displacement; their yaw moments are left out).
-    phase (4,), u (4, 2)."""
+    out of the trunk's angular momentum (``k_leg``, kg m: one leg's angular momentum about the
+    centre of mass per m/s of foot speed; their yaw moments are left out).  phase (4,), u (4, 2)."""
     dt = 1.0 / (freq * n)
     t = jnp.arange(n + 1, dtype=jnp.float32) * dt  # step boundaries
     ph = jnp.mod(phase[None, :] + t[:, None] * freq, 1.0)  # (N+1, 4)

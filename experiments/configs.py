@@ -286,7 +286,7 @@ PAPER_SAFE_MODE = {"racecar": (dict(improve_kappa=2.0, trust_radius=0.03), True)
 
 # The quadruped's paper protocol runs one evaluation seed per trained model (3 runs per robot and
 # command and row, one per training seed; 360 per row): its evaluation is the costliest stage of
-# `make paper` (about 50 min per test set with three seeds on two CPU devices), and in the three-seed
+# `make paper` (about 24 min per test set with one seed, three times that with three), and in the three-seed
 # run (641c2cd, docs/results.md) the seeds were nearly copies for the safe-mode rows (Nominal, OCCAM,
 # context-only, no-meta: 95-97 % of robot-command pairs gave the same rewards on all three).  For
 # LK-GP, Reptile and the paper search the seeds differ (5-6 % the same); seed 0 alone moved their
@@ -299,8 +299,8 @@ PAPER_EVAL_SEEDS = {"quadruped": (0,)}
 # 2-core CPU with one JAX CPU device per core, as `make paper` runs it, alone; `paper` prints them as its
 # estimate (docs/results.md, "`make paper`: time").  Branin, Hartmann and the quadrotor: one `make paper`
 # in a fresh clone of 1d8a4ce; the race car: `make paper PAPER_SYSTEMS=racecar` in a fresh clone of
-# 4e0bd7d; the quadruped: its `paper` run at 1d8421f
-# (trainings), the 180-task dataset stage at 3f98588 and the `paper` run at 2ef8467 (both evaluations).
+# 4e0bd7d; the quadruped: `make paper PAPER_SYSTEMS=quadruped` in a fresh clone of 1e9fa41, its dataset
+# stage the 180-task `make dataset` of the same clone (the same dataset).
 # The CPU's speed varied between measurements (the same code's stages other than the baselines' took
 # 1.3x (Branin, Hartmann) to 1.9x (race car) as long at e66afb9 as at 1d8a4ce), so these are the times
 # at each measurement.
@@ -309,7 +309,7 @@ PAPER_MINUTES: dict[str, dict[str, float]] = {
     "hartmann": {"dataset": 0.1, "train": 0.6, "train-nll": 0.7, "train-baselines": 0.7, "eval": 2.9},
     "racecar": {"dataset": 1.2, "train": 1.9, "train-baselines": 5.3, "eval": 4.1, "eval-ood": 3.3},
     "quadrotor": {"dataset": 6.3, "train": 4.6, "train-baselines": 6.9, "eval": 4.8, "eval-ood": 8.1},
-    "quadruped": {"dataset": 16.2, "train": 1.4, "train-baselines": 7.2, "eval": 40.6, "eval-ood": 37.8},
+    "quadruped": {"dataset": 12.8, "train": 1.1, "train-baselines": 1.7, "eval": 23.7, "eval-ood": 17.6},
 }
 
 

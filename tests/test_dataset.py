@@ -134,7 +134,8 @@ def test_an_option_field_added_later_keeps_old_fingerprints_at_its_default():
     prints = {dataset.make_fingerprint(quadruped, 8, 4, 0)}
     for k in ("swing_end_speed", "trot_swing_end_speed", "m_swing"):
         other = get_system("quadruped", tuning=Tuning(**{k: 0.5}))
-        assert f"{k}=0.5" in repr(other) and len(dataset.system_spec(other)["tuning"]) == len(Tuning._fields) - (k != "swing_end_speed")
+        n_kept = len(Tuning._fields) - (k != "swing_end_speed")  # swing_end_speed off its default is kept too
+        assert f"{k}=0.5" in repr(other) and len(dataset.system_spec(other)["tuning"]) == n_kept
         prints.add(dataset.make_fingerprint(other, 8, 4, 0))
     assert len(prints) == 4
 

@@ -198,6 +198,7 @@ def swing_reaction(phase, freq, u, end_slope, k_leg, n: int = HORIZON, duration:
     swing = (ph >= duration)[..., None]
     step = u * (duration / freq)  # (4, 2) lift-off to touchdown
     ds_dt = freq / (1.0 - duration)
+    # d/dt of gait.swing_path from -step / 2 to step / 2 (the tests check it against its autodiff)
     v_swing = (step * 6.0 * s * (1.0 - s) + end_slope * (1.0 - 6.0 * s + 6.0 * s * s)) * ds_dt
     v_rel = jnp.where(swing, v_swing, -u[None])  # (N+1, 4, 2)
     a = jnp.sum(jnp.diff(v_rel, axis=0), axis=1) / dt  # (N, 2), summed over the legs

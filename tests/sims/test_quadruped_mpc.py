@@ -337,6 +337,7 @@ def test_known_moments_enter_the_free_response_as_a_double_integral():
     pushed = mpc.build_problem(*args, moments=jnp.tile(jnp.asarray(M), (mpc.HORIZON, 1)))
     alpha = np.linalg.solve(inertia, M)
     t = (np.arange(mpc.HORIZON) + 1.0) * float(plain.dt)
-    np.testing.assert_allclose(np.asarray(pushed.p_err - plain.p_err)[:, 3:], 0.5 * np.outer(t**2, alpha), rtol=1e-4, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(pushed.v_err - plain.v_err)[:, 3:], np.outer(t, alpha), rtol=1e-4, atol=1e-7)
+    d_angle, d_rate = np.asarray(pushed.p_err - plain.p_err)[:, 3:], np.asarray(pushed.v_err - plain.v_err)[:, 3:]
+    np.testing.assert_allclose(d_angle, 0.5 * np.outer(t**2, alpha), rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(d_rate, np.outer(t, alpha), rtol=1e-4, atol=1e-7)
     np.testing.assert_array_equal(np.asarray(pushed.me), np.asarray(plain.me))

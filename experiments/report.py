@@ -15,6 +15,28 @@ PAPER_TABLE10 = {
 }
 BENCH_SCALE = {"branin": 1.0, "hartmann": 1e4}
 
+# supp. Fig. 1: the paper's per-trial curves (raw value, mean over test vectors and seeds), read off the
+# figure: method -> [(first trial, last trial, low, high)], in the units of Table 10 (Hartmann x 1e-4).
+# A single value has low == high; a range is the band the curve stays in over those trials.
+_BRANIN_WINDOWS = ((0, 0), (15, 19), (40, 40), (60, 60), (95, 99))
+_BRANIN_OCCAM = [(a, b, v, v) for (a, b), v in zip(_BRANIN_WINDOWS, (4.3, 3.2, 2.3, 1.9, 1.65))]
+PAPER_FIG1 = {
+    "branin": {
+        "OCCAM": _BRANIN_OCCAM,
+        "OCCAM (no-meta)": _BRANIN_OCCAM,  # the paper's no-meta curve lies within about 0.1 of OCCAM's
+        "OCCAM (context-only)": [(a, b, 4.25, 4.25) for a, b in _BRANIN_WINDOWS],  # flat
+        "F-PACOH": [(0, 0, 5.4, 5.4), (30, 30, 2.7, 2.7), (99, 99, 2.2, 2.2)],
+        "Reptile": [(0, 0, 10.6, 10.6), (30, 30, 4.0, 4.0), (99, 99, 3.4, 3.4)],
+    },
+    "hartmann": {
+        "OCCAM": [(0, 0, 14.0, 14.0), (10, 10, 6.0, 6.0), (20, 30, 3.0, 3.0), (39, 39, 2.0, 2.0)],
+        "OCCAM (no-meta)": [(15, 39, 7.0, 7.0)],
+        "OCCAM (context-only)": [(0, 39, 13.0, 18.0)],
+        "F-PACOH": [(0, 39, 3.0, 5.0)],
+        "Reptile": [(0, 39, 1.0, 2.0)],
+    },
+}
+
 
 def write_table(rows: list[dict], path_stem: Path, title: str = "") -> str:
     """Write ``rows`` (same keys) as ``<stem>.md`` and ``<stem>.csv``; returns the markdown."""
@@ -76,6 +98,59 @@ def benchmark_rows(system: str, results: dict, last_k: int) -> list[dict]:
             "training seeds": len(eps),
         })
     return rows
+
+
+def _window(first: int, last: int) -> str:
+    return str(first) if first == last else f"{first}-{last}"
+
+
+def benchmark_curve_rows(system: str, results: dict) -> list[dict]:
+    """supp. Fig. 1 in numbers: each method's raw value per trial (mean over runs and training seeds),
+    averaged over the trial windows that the paper's curve was read at, beside the read-off value.
+    Methods without a read-off get the windows of OCCAM's."""
+    scale = BENCH_SCALE.get(system, 1.0)
+    paper = PAPER_FIG1.get(system, {})
+    unit = " (x 1e-4)" if scale != 1.0 else ""
+    rows = []
+    for name, eps in results.items():
+        eps = eps if isinstance(eps, list) else [eps]
+        T = eps[0].metrics.shape[-2]
+        windows = paper.get(name) or [(a, b, None, None) for a, b, *_ in paper.get("OCCAM", [(0, T - 1)])]
+        for first, last, low, high in windows:
+            if last >= T:
+                continue
+            per_seed = [ep.metrics[..., first:last + 1, 0].mean(-1) * scale for ep in eps]  # each (R, S)
+            pooled = np.concatenate([v.reshape(-1) for v in per_seed])
+            read = "-" if low is None else (f"{low:.3g}" if low == high else f"{low:.3g}-{high:.3g}")
+            rows.append({"method": name, "trials": _window(first, last),
+                         f"ours: value{unit}": f"{pooled.mean():.3g}", "between training seeds": spread(per_seed),
+                         f"paper (read off supp. Fig. 1){unit}": read})
+    return rows
+
+
+def plot_benchmark_curves(system: str, results: dict, path: Path) -> None:
+    """supp. Fig. 1: raw value per trial, mean over runs and training seeds, with the paper's curves'
+    read-off values as markers (a band where the paper's curve stays in a range) in the same colour."""
+    plt = _plt()
+    scale = BENCH_SCALE.get(system, 1.0)
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for name, ep in results.items():
+        f = ep.metrics[..., 0].reshape(-1, ep.metrics.shape[-2]) * scale
+        (line,) = ax.plot(np.arange(f.shape[-1]), f.mean(0), label=name)
+        for first, last, low, high in PAPER_FIG1.get(system, {}).get(name, []):
+            if first == last:
+                ax.plot([first], [low], "o", mfc="none", color=line.get_color())
+            else:
+                ax.fill_between([first, last], [low] * 2, [high] * 2, color=line.get_color(), alpha=0.15, lw=0)
+                ax.plot([first, last], [(low + high) / 2] * 2, "--", color=line.get_color(), lw=1)
+    ax.set_xlabel("trial")
+    ax.set_ylabel("value per trial" + (" (x 1e-4)" if scale != 1.0 else "") + " (lower is better)")
+    ax.set_title(f"{system}: value per trial (markers: the paper's, supp. Fig. 1)")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def plot_best_so_far(system: str, results: dict, path: Path) -> None:

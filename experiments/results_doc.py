@@ -31,8 +31,8 @@ rows run the NLL phase-2 loss, which validation chose over the paper's MSE, and 
 row beside them; in-distribution test sets on the robots; the race car under the original code's
 braking and crash rules)."""
 
-TABLES = ("table", "gain_classes", "search", "loss_comparison", "mass_drop", "friction_sweep", "drifting_grip", "sensitivity",
-          "sensitivity_model_nll", "sensitivity_model_cal", "sensitivity_f_pacoh")
+TABLES = ("table", "curves", "gain_classes", "search", "loss_comparison", "mass_drop", "friction_sweep",
+          "drifting_grip", "sensitivity", "sensitivity_model_nll", "sensitivity_model_cal", "sensitivity_f_pacoh")
 
 
 # supp. Table 11 (in-distribution robots): (average final reward, crash %) per method and robot
@@ -106,7 +106,8 @@ def section(folder: Path, name: str | None = None) -> str:
     if prov:
         dirty = " (with uncommitted changes)" if prov.get("dirty") else ""
         lines += [f"Made by `{prov['command']}` at commit `{prov['commit']}`{dirty}, config `{prov['config']}` "
-                  f"(fingerprint `{prov['config_fingerprint']}`), on {prov['machine']}.", ""]
+                  f"(fingerprint `{prov['config_fingerprint']}`), on {prov['machine']}"
+                  + (f"; {prov['packages']}" if prov.get("packages") else "") + ".", ""]
     for name in TABLES:
         md = folder / f"{name}.md"
         if md.exists():

@@ -317,7 +317,24 @@ def write_provenance(cfg: ExperimentConfig, root: Path) -> None:
         command="python -m experiments.run " + " ".join(sys.argv[1:]), commit=commit, dirty=dirty,
         config=f"experiments/configs.py::CONFIGS[{cfg.system!r}]", config_fingerprint=fingerprint(cfg),
         machine=f"{platform.machine()}, {os.cpu_count()} CPU cores, JAX {jax.__version__} on "
-                f"{jax.default_backend()} ({jax.device_count()} device(s))"), indent=1))
+                f"{jax.default_backend()} ({jax.device_count()} device(s))", packages=package_versions()), indent=1))
+
+
+# the installed packages whose versions can change a result's last bits (pyproject.toml pins only minimums)
+RESULT_PACKAGES = ("jax", "jaxlib", "flax", "optax", "numpy", "mujoco", "mujoco-mjx", "orbax-checkpoint")
+
+
+def package_versions() -> str:
+    """``name version`` of each of ``RESULT_PACKAGES`` that is installed, comma-separated."""
+    from importlib import metadata
+
+    found = []
+    for name in RESULT_PACKAGES:
+        try:
+            found.append(f"{name} {metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            pass
+    return ", ".join(found)
 
 
 def write_robot_reports(cfg: ExperimentConfig, root: Path, system, results: dict, params, title: str) -> None:
@@ -359,7 +376,11 @@ def write_reports(cfg: ExperimentConfig, root: Path, system, results: dict, titl
                                                  cfg.last_k), root / "loss_comparison",
                            f"{system.name}: phase-2 loss, OCCAM ({cfg.occam_loss.upper()}, its loss here) vs "
                            f"{variant} (MSE: filter-then-predict, the paper's; NLL: ALPaCA)")
-    report.plot_best_so_far(system.name, {k: report.pool(v) for k, v in results.items()}, root / "best_per_trial.png")
+    report.write_table(report.benchmark_curve_rows(system.name, main), root / "curves",
+                       f"{system.name}: value per trial beside the paper's curves (supp. Fig. 1)")
+    pooled = {k: report.pool(v) for k, v in results.items()}
+    report.plot_best_so_far(system.name, pooled, root / "best_per_trial.png")
+    report.plot_benchmark_curves(system.name, {k: pooled[k] for k in main}, root / "value_per_trial.png")
     print(md)
 
 

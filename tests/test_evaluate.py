@@ -114,3 +114,25 @@ def test_equal_gains_give_equal_bits_whichever_adapter_chose_them():
     for field in ("gains", "metrics", "reward", "alive"):
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
     assert not np.array_equal(a.predicted, b.predicted)  # the second adapter did predict
+
+
+def test_benchmark_curve_table_averages_the_paper_windows_over_runs_and_training_seeds():
+    # value per trial = trial index (seed 0) and trial index + 2 (seed 1), 3 runs x 2 run seeds, 100 trials
+    T = 100
+    def ep(offset):
+        m = np.broadcast_to(np.arange(T, dtype=float) + offset, (3, 2, T)).copy()[..., None]
+        z = np.zeros((3, 2, T))
+        return Episode(z, m, z, z, z, z.astype(bool), z.astype(bool), z, z, z.astype(bool), np.ones((3, 2), bool))
+    rows = report.benchmark_curve_rows("branin", {"OCCAM": [ep(0.0), ep(2.0)], "new": [ep(0.0)]})
+    occam = {r["trials"]: r for r in rows if r["method"] == "OCCAM"}
+    # trials 15-19: mean 17 on seed 0, 19 on seed 1 -> 18 pooled, between seeds 18 ± 1
+    assert occam["15-19"]["ours: value"] == "18" and occam["15-19"]["between training seeds"] == "18 ± 1"
+    assert occam["15-19"]["paper (read off supp. Fig. 1)"] == "3.2"
+    assert occam["0"]["ours: value"] == "1" and occam["95-99"]["ours: value"] == "98"
+    # a method the paper has no curve for is read at OCCAM's windows, with no paper value
+    new = [r for r in rows if r["method"] == "new"]
+    assert [r["trials"] for r in new] == list(occam) and {r["paper (read off supp. Fig. 1)"] for r in new} == {"-"}
+    # Hartmann's unit is 1e-4, and a read-off band prints as a range
+    h = report.benchmark_curve_rows("hartmann", {"Reptile": [ep(0.0)]})
+    assert h == [{"method": "Reptile", "trials": "0-39", "ours: value (x 1e-4)": f"{19.5e4:.3g}",
+                  "between training seeds": "-", "paper (read off supp. Fig. 1) (x 1e-4)": "1-2"}]

@@ -286,7 +286,7 @@ PAPER_SAFE_MODE = {"racecar": (dict(improve_kappa=2.0, trust_radius=0.03), True)
 
 # The quadruped's paper protocol runs one evaluation seed per trained model (3 runs per robot and
 # command and row, one per training seed; 360 per row): its evaluation is the costliest stage of
-# `make paper` (about 24 min per test set with one seed, three times that with three), and in the three-seed
+# `make paper` (about 14 min per test set with one seed, three times that with three), and in the three-seed
 # run (641c2cd, docs/results.md) the seeds were nearly copies for the safe-mode rows (Nominal, OCCAM,
 # context-only, no-meta: 95-97 % of robot-command pairs gave the same rewards on all three).  For
 # LK-GP, Reptile and the paper search the seeds differ (5-6 % the same); seed 0 alone moved their
@@ -297,19 +297,15 @@ PAPER_EVAL_SEEDS = {"quadruped": (0,)}
 
 # minutes per stage of `python -m experiments.run paper --system <name>` from scratch on the project's
 # 2-core CPU with one JAX CPU device per core, as `make paper` runs it, alone; `paper` prints them as its
-# estimate (docs/results.md, "`make paper`: time").  Branin, Hartmann and the quadrotor: one `make paper`
-# in a fresh clone of 1d8a4ce; the race car: `make paper PAPER_SYSTEMS=racecar` in a fresh clone of
-# 4e0bd7d; the quadruped: `make paper PAPER_SYSTEMS=quadruped` in a fresh clone of 1e9fa41, its dataset
-# stage the 180-task `make dataset` of the same clone (the same dataset).
-# The CPU's speed varied between measurements (the same code's stages other than the baselines' took
-# 1.3x (Branin, Hartmann) to 1.9x (race car) as long at e66afb9 as at 1d8a4ce), so these are the times
-# at each measurement.
+# estimate (docs/results.md, "`make paper`: time"): one `make paper` in a fresh clone of affea4e, 84.9 min.
+# The CPU's speed varies between runs (the same code's Branin evaluation took 150 s in one run and 302 s
+# in another), so these are the times of that run.
 PAPER_MINUTES: dict[str, dict[str, float]] = {
-    "branin": {"dataset": 0.1, "train": 0.7, "train-nll": 1.1, "train-baselines": 0.6, "eval": 6.2},
-    "hartmann": {"dataset": 0.1, "train": 0.6, "train-nll": 0.7, "train-baselines": 0.7, "eval": 2.9},
-    "racecar": {"dataset": 1.2, "train": 1.9, "train-baselines": 5.3, "eval": 4.1, "eval-ood": 3.3},
-    "quadrotor": {"dataset": 6.3, "train": 4.6, "train-baselines": 6.9, "eval": 4.8, "eval-ood": 8.1},
-    "quadruped": {"dataset": 12.8, "train": 1.1, "train-baselines": 1.7, "eval": 23.7, "eval-ood": 17.6},
+    "branin": {"dataset": 0.1, "train": 0.6, "train-nll": 0.9, "train-baselines": 0.5, "eval": 5.0},
+    "hartmann": {"dataset": 0.1, "train": 0.5, "train-nll": 0.5, "train-baselines": 0.4, "eval": 2.2},
+    "racecar": {"dataset": 0.9, "train": 1.5, "train-baselines": 2.8, "eval": 3.6, "eval-ood": 3.1},
+    "quadrotor": {"dataset": 6.2, "train": 2.9, "train-baselines": 3.6, "eval": 3.9, "eval-ood": 7.9},
+    "quadruped": {"dataset": 8.0, "train": 0.8, "train-baselines": 1.1, "eval": 14.4, "eval-ood": 13.0},
 }
 
 
